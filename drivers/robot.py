@@ -1,0 +1,266 @@
+"""The robot's hardware description: geometry, masses, drives, sensors, limits.
+
+One TOML file (default: ``drivers/robot.toml``) describes the robot, its drives and its
+sensors. Both processes read it: the controller takes its *nominal* model from it, the plant
+emulator starts from it and applies its scenario (mismatch, payload, ...) to get the *true*
+robot. Every section is a frozen dataclass; unknown keys and out-of-range values raise
+:class:`~drivers.errors.ConfigError` naming the key.
+
+Frames and conventions (DESIGN.md): wheel 1 is the left wheel, wheel 2 the right; ``b`` is
+the axle half-length, ``d`` the distance of the body's centre of mass ahead of the axle
+midpoint, ``r`` the wheel radius, all in metres; heading ``theta`` is counter-clockwise from
+the ``world`` x axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from drivers.errors import ConfigError
+
+DEFAULT_ROBOT_FILE = Path(__file__).with_name("robot.toml")
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Masses and geometry of the reduced Appell model (DESIGN.md, "Dynamics").
+
+    The paper gives ``m_w, m_c, b, d, r``; ``m_prime, w, l`` are our choice, justified in
+    ``docs/model.md``.
+    """
+
+    #: body (chassis) mass [kg]
+    m_c: float = 20.0
+    #: mass of one wheel [kg]
+    m_w: float = 1.0
+    #: spin inertia of one wheel over r² [kg]; a uniform disk has m_w / 2
+    m_prime: float = 0.5
+    #: wheel radius [m]
+    r: float = 0.1
+    #: axle half-length [m]
+    b: float = 0.5
+    #: body centre of mass ahead of the axle midpoint [m]
+    d: float = 0.25
+    #: body half-width [m]
+    w: float = 0.4
+    #: body half-length [m]
+    l: float = 0.5  # noqa: E741  (the paper's symbol)
+
+    @property
+    def a1(self) -> float:
+        """Translational mass a1 = m_c + 2 m_w + 2 m' [kg]."""
+        return self.m_c + 2.0 * self.m_w + 2.0 * self.m_prime
+
+    @property
+    def a2(self) -> float:
+        """First moment a2 = m_c d [kg m]."""
+        return self.m_c * self.d
+
+    @property
+    def a3(self) -> float:
+        """Yaw inertia a3 about wheel 1's contact axis [kg m²] (DESIGN.md)."""
+        return (
+            self.m_c * (self.d**2 + self.b**2)
+            + self.m_c * (self.w**2 + self.l**2) / 3.0
+            + self.m_prime * (self.r**2 + 4.0 * self.b**2)
+            + 4.0 * self.m_w * self.b**2
+        )
+
+    def _validate(self) -> None:
+        for name in ("m_c", "m_w", "r", "b"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f'robot.{name} must be positive, got {getattr(self, name)}')
+        for name in ("m_prime", "d", "w", "l"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"robot.{name} must not be negative, got {getattr(self, name)}")
+        if not self.a3 > self.a1 * self.b**2:
+            raise ConfigError("robot parameters give a mass matrix that is not positive definite")
+
+
+@dataclass(frozen=True)
+class DriveSpec:
+    """An emulated (or real) motor drive, per wheel."""
+
+    #: absolute torque limit at the wheel [N m]
+    torque_limit_Nm: float = 5.0
+    #: first-order torque lag time constant [s]; 0 = none
+    torque_lag_s: float = 0.002
+    #: command watchdog: no valid torque frame for this long disarms the drive [s]
+    watchdog_s: float = 0.05
+    #: viscous wheel friction [N m s/rad]
+    viscous_Nms: float = 0.01
+    #: Coulomb wheel friction [N m], smoothed by tanh(phi_dot / coulomb_vel)
+    coulomb_Nm: float = 0.05
+    #: velocity scale of the smooth Coulomb term [rad/s]
+    coulomb_vel_rad_s: float = 0.05
+    #: maximum wheel speed [rad/s]
+    max_speed_rad_s: float = 30.0
+
+    def _validate(self) -> None:
+        for name in ("torque_limit_Nm", "watchdog_s", "max_speed_rad_s", "coulomb_vel_rad_s"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"drives.{name} must be positive, got {getattr(self, name)}")
+        for name in ("torque_lag_s", "viscous_Nms", "coulomb_Nm"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"drives.{name} must not be negative, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    """Wheel encoder and the drive's velocity estimate."""
+
+    #: counts per wheel revolution (quadrature edges)
+    counts_per_rev: int = 16384
+    #: bandwidth of the drive-side PLL velocity estimate [rad/s]
+    pll_bandwidth_rad_s: float = 1000.0
+
+    def _validate(self) -> None:
+        if self.counts_per_rev < 4:
+            raise ConfigError(f"encoder.counts_per_rev must be >= 4, got {self.counts_per_rev}")
+        if not self.pll_bandwidth_rad_s > 0.0:
+            raise ConfigError("encoder.pll_bandwidth_rad_s must be positive")
+
+    @property
+    def rad_per_count(self) -> float:
+        """Wheel angle of one count [rad]."""
+        return 2.0 * math.pi / self.counts_per_rev
+
+
+@dataclass(frozen=True)
+class GyroSpec:
+    """Yaw-rate gyro (MEMS class)."""
+
+    #: white-noise density [rad/s/sqrt(Hz)]
+    noise_density: float = 1.0e-4
+    #: bias random walk [rad/s/sqrt(s)]
+    bias_random_walk: float = 2.0e-5
+    #: initial bias standard deviation [rad/s]
+    bias_initial: float = 2.0e-3
+    #: output resolution [rad/s]
+    resolution: float = 2.5e-4
+    #: measurement range, symmetric [rad/s]
+    range_rad_s: float = 8.0
+
+    def _validate(self) -> None:
+        for name in ("noise_density", "bias_random_walk", "bias_initial", "resolution"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"gyro.{name} must not be negative, got {getattr(self, name)}")
+        if not self.range_rad_s > 0.0:
+            raise ConfigError("gyro.range_rad_s must be positive")
+
+
+@dataclass(frozen=True)
+class PoseSensorSpec:
+    """Absolute pose sensor (motion capture / UWB style) of the axle midpoint."""
+
+    #: fix rate [Hz]
+    rate_hz: float = 20.0
+    #: position noise, per axis [m]
+    sigma_xy_m: float = 0.01
+    #: heading noise [rad] (0.5 degrees)
+    sigma_theta_rad: float = 0.0087
+    #: latency from sampling to the frame on the bus [s]
+    latency_s: float = 0.03
+    #: probability that a fix is lost
+    dropout_prob: float = 0.02
+    #: probability that a fix is an outlier
+    outlier_prob: float = 0.005
+    #: outlier magnitude, position [m]
+    outlier_m: float = 0.5
+
+    def _validate(self) -> None:
+        if not self.rate_hz > 0.0:
+            raise ConfigError("pose_sensor.rate_hz must be positive")
+        for name in ("sigma_xy_m", "sigma_theta_rad", "latency_s", "outlier_m"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"pose_sensor.{name} must not be negative")
+        for name in ("dropout_prob", "outlier_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"pose_sensor.{name} must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    """The whole robot: model parameters, drives and sensors."""
+
+    robot: RobotParams = field(default_factory=RobotParams)
+    drives: DriveSpec = field(default_factory=DriveSpec)
+    encoder: EncoderSpec = field(default_factory=EncoderSpec)
+    gyro: GyroSpec = field(default_factory=GyroSpec)
+    pose_sensor: PoseSensorSpec = field(default_factory=PoseSensorSpec)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Return the description as plain nested dictionaries (TOML/JSON shaped)."""
+        return dataclasses.asdict(self)
+
+
+T = TypeVar("T")
+
+
+def dataclass_from_mapping(cls: type[T], values: Mapping[str, Any], where: str) -> T:
+    """Build the frozen dataclass ``cls`` from ``values``, strictly.
+
+    :param where: dotted name of the section, for error messages
+    :raises ConfigError: on an unknown key, a wrong type or a value its ``_validate`` refuses
+    """
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"[{where}] must be a table, got {type(values).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    kwargs: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f'unknown key "{where}.{key}" (known: {known})')
+        default = getattr(cls(), key)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = dataclass_from_mapping(type(default), value, f"{where}.{key}")
+            continue
+        if isinstance(default, bool) or not isinstance(default, (int, float)):
+            if not isinstance(value, type(default)):
+                raise ConfigError(
+                    f'expected "{where}.{key}" of type {type(default).__name__}, '
+                    f"but got {value!r}"
+                )
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f'expected "{where}.{key}" to be a number, but got {value!r}')
+        elif isinstance(default, int) and not isinstance(value, int):
+            raise ConfigError(f'expected "{where}.{key}" to be an integer, but got {value!r}')
+        elif not math.isfinite(value):
+            raise ConfigError(f'expected "{where}.{key}" to be finite, but got {value!r}')
+        kwargs[key] = float(value) if isinstance(default, float) else value
+    obj = cls(**kwargs)
+    validate = getattr(obj, "_validate", None)
+    if validate is not None:
+        validate()
+    return obj
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file.
+
+    :raises ConfigError: when the file is missing, unreadable or not valid TOML
+    """
+    try:
+        with open(path, "rb") as file:
+            return tomllib.load(file)
+    except FileNotFoundError:
+        raise ConfigError(f"no such file: {path}") from None
+    except OSError as error:
+        raise ConfigError(f"cannot read {path}: {error.strerror}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: invalid TOML: {error}") from None
+
+
+def load_robot(path: str | Path | None = None) -> RobotDescription:
+    """Load a robot description file (default: :data:`DEFAULT_ROBOT_FILE`).
+
+    :raises ConfigError: on a missing file, invalid TOML, unknown keys or bad values
+    """
+    values = read_toml(path if path is not None else DEFAULT_ROBOT_FILE)
+    return dataclass_from_mapping(RobotDescription, values, "robot_description")

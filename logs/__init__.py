@@ -1,0 +1,1 @@
+"""MCAP logs: schemas, the writer both processes use, the reader, and the analysis."""
