@@ -1,0 +1,295 @@
+"""Opening the CAN bus, from python-can's own flags, and the per-node bus wrapper.
+
+Both processes call :func:`add_bus_arguments` and :func:`open_bus`, so ``wmr-plant``,
+``wmr-controller`` and ``wmr-hil run`` take the same flags as ``python -m can.logger``
+(``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs k=v …``).
+
+Resolution order: an explicit ``-i`` wins; without one, python-can's own configuration
+(``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/.canrc``) is honoured; without that, ``auto``:
+SocketCAN ``vcan0`` when the kernel has AF_CAN and ``vcan0`` exists, otherwise python-can's
+``udp_multicast``, host-local. The choice and the reason are reported.
+
+``udp_multicast`` is always host-local here: the hop limit is 0 (anything else is refused),
+the group is joined on the loopback interface and sent through it, so not even an IGMP
+report leaves the host (:class:`HostLocalMulticastBus`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import struct
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import can.cli
+from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus, UdpMulticastBus
+
+from drivers.errors import BusUnavailableError, ConfigError
+
+#: IPv4 multicast group of the host-local bus (python-can's default IPv4 group)
+DEFAULT_GROUP = UdpMulticastBus.DEFAULT_GROUP_IPv4
+#: UDP port of the host-local bus (python-can's default); tests pass their own
+DEFAULT_PORT = 43113
+#: SocketCAN channel that ``auto`` looks for
+DEFAULT_VCAN = "vcan0"
+
+FrameHook = Callable[[can.Message, str], None]
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add python-can's bus flags to ``parser``, with ``auto`` as an extra interface.
+
+    The flags are python-can's own (:func:`can.cli.add_bus_arguments`), so their spelling
+    and parsing (``--bus-kwargs port=43200``) match ``python -m can.logger``.
+    """
+    can.cli.add_bus_arguments(parser, filter_arg=False)
+    for action in parser._actions:  # the one place we extend python-can's flag set
+        if action.dest == "interface":
+            action.choices = ["auto", *sorted(can.VALID_INTERFACES)]
+            action.help = (
+                "python-can interface; 'auto' (default, unless python-can's config names one): "
+                f"socketcan {DEFAULT_VCAN} when the kernel has it, else host-local udp_multicast"
+            )
+
+
+@dataclass(frozen=True)
+class BusChoice:
+    """A resolved bus: what python-can is asked to open, and why."""
+
+    interface: str
+    channel: str | None
+    kwargs: dict[str, Any]
+    reason: str
+
+    def describe(self) -> str:
+        """One line for the user, e.g. ``udp_multicast 239.74.163.2 port 43113 …``."""
+        extra = " ".join(f"{k}={v}" for k, v in sorted(self.kwargs.items()))
+        return f"{self.interface} {self.channel or ''} {extra}".strip() + f" ({self.reason})"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the choice for run.json."""
+        return {"interface": self.interface, "channel": self.channel, "kwargs": self.kwargs,
+                "reason": self.reason}
+
+
+def kernel_has_socketcan() -> tuple[bool, str]:
+    """Return whether this kernel can open a raw CAN socket, and why not if it cannot."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "Python has no AF_CAN on this platform"
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as error:
+        return False, f"the kernel has no AF_CAN ({error.strerror})"
+    sock.close()
+    return True, "the kernel has AF_CAN"
+
+
+def resolve_bus(namespace: argparse.Namespace) -> BusChoice:
+    """Resolve the bus flags in ``namespace`` (see the module docstring for the order).
+
+    :raises ConfigError: for an invalid combination, e.g. a non-zero multicast hop limit
+    """
+    kwargs: dict[str, Any] = dict(getattr(namespace, "bus_kwargs", {}) or {})
+    for key in ("bitrate", "fd", "data_bitrate", "timing"):
+        if key in namespace:
+            kwargs[key] = getattr(namespace, key)
+    interface = getattr(namespace, "interface", None)
+    channel = getattr(namespace, "channel", None)
+    reason = "from -i"
+    if interface is None:
+        config = _python_can_config()
+        if config.get("interface"):
+            interface = config["interface"]
+            channel = channel if channel is not None else config.get("channel")
+            for key, value in config.items():
+                if key not in ("interface", "channel") and value is not None:
+                    kwargs.setdefault(key, value)
+            reason = "from python-can's configuration (CAN_INTERFACE or ~/.canrc)"
+        else:
+            interface = "auto"
+    if interface == "auto":
+        ok, why = kernel_has_socketcan()
+        if ok and os.path.exists(f"/sys/class/net/{channel or DEFAULT_VCAN}"):
+            interface, channel = "socketcan", channel or DEFAULT_VCAN
+            reason = f"auto: {why} and {channel} exists"
+        else:
+            if ok:
+                why = f"{why} but {channel or DEFAULT_VCAN} does not exist"
+            interface, channel = "udp_multicast", None
+            reason = f"auto: {why}; host-local udp_multicast instead"
+    if interface == "udp_multicast":
+        channel = channel or DEFAULT_GROUP
+        hop_limit = kwargs.pop("hop_limit", 0)
+        if hop_limit != 0:
+            raise ConfigError(
+                f"refusing udp_multicast with hop_limit={hop_limit}: wmr-hil keeps multicast "
+                "on this host (hop_limit=0); use socketcan for a bus between machines"
+            )
+        kwargs.setdefault("port", DEFAULT_PORT)
+        if not isinstance(kwargs["port"], int) or not 0 < kwargs["port"] < 65536:
+            raise ConfigError(f"expected --bus-kwargs port=1..65535, but got {kwargs['port']!r}")
+    return BusChoice(interface, channel, kwargs, reason)
+
+
+def _python_can_config() -> dict[str, Any]:
+    """Return python-can's own configuration (environment, ``~/.canrc``), or ``{}``.
+
+    :raises ConfigError: when that configuration names an interface python-can lacks
+    """
+    named = {**can.util.load_file_config(), **can.util.load_environment_config()}
+    if not (named.get("interface") or named.get("bustype")):
+        return {}
+    try:
+        return dict(can.util.load_config())
+    except (can.CanInterfaceNotImplementedError, ValueError, TypeError) as error:
+        raise ConfigError(f"python-can configuration: {error}") from None
+
+
+class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
+    """python-can's multicast socket, joined and sent on the loopback interface only."""
+
+    def _create_socket(self, address_family: socket.AddressFamily) -> socket.socket:
+        if address_family != socket.AF_INET:
+            raise OSError("host-local multicast needs an IPv4 group")
+        sock = socket.socket(address_family, socket.SOCK_DGRAM)
+        try:
+            loopback = socket.inet_aton("127.0.0.1")
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+            sock.bind(("", self.port))
+            request = socket.inet_aton(self.group) + loopback
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, request)
+        except OSError:
+            sock.close()
+            raise
+        self.timestamp_nanosecond = False
+        return sock
+
+
+class HostLocalMulticastBus(UdpMulticastBus):
+    """python-can's ``udp_multicast`` bus that never leaves the host (hop limit 0, loopback).
+
+    Frames are python-can's own msgpack datagrams, so the framing is that of the stock
+    interface; only the socket's interface and hop limit differ.
+
+    :param channel: IPv4 multicast group, e.g. ``239.74.163.2``
+    :param port: UDP port; parallel runs must use distinct ports
+    """
+
+    def __init__(self, channel: str = DEFAULT_GROUP, port: int = DEFAULT_PORT,
+                 **kwargs: Any) -> None:
+        can.BusABC.__init__(self, channel, **kwargs)
+        try:
+            self._multicast = _LoopbackMulticast(channel, port, 0)
+        except (OSError, can.CanError) as error:
+            raise BusUnavailableError(
+                f"cannot open host-local multicast {channel} port {port}: {error}"
+            ) from None
+        self._can_protocol = can.CanProtocol.CAN_20
+
+
+def open_can_bus(choice: BusChoice, can_filters: Sequence[dict[str, int]] | None = None
+                 ) -> can.BusABC:
+    """Open the python-can bus of ``choice``; kernel filters apply on SocketCAN.
+
+    :raises BusUnavailableError: with a one-line hint (e.g. how to create ``vcan0``)
+    """
+    kwargs = dict(choice.kwargs)
+    if choice.interface == "udp_multicast":
+        return HostLocalMulticastBus(choice.channel or DEFAULT_GROUP, can_filters=can_filters,
+                                     **kwargs)
+    try:
+        return can.Bus(interface=choice.interface, channel=choice.channel,
+                       can_filters=can_filters, **kwargs)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as error:
+        hint = ""
+        if choice.interface == "socketcan":
+            hint = (f"; create it with: sudo modprobe vcan && sudo ip link add dev "
+                    f"{choice.channel} type vcan && sudo ip link set up {choice.channel}")
+        text = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise BusUnavailableError(
+            f"cannot open {choice.interface} channel {choice.channel}: {text}{hint}"
+        ) from None
+
+
+class NodeBus:
+    """One node's view of the bus: drains the socket and drops the node's own frames.
+
+    ``udp_multicast`` echoes every frame to its sender; each node tags what it sends with a
+    channel name of its own and drops received frames carrying that tag. SocketCAN does not
+    echo (``receive_own_messages`` is off), so the tag is inert there.
+
+    :param bus: an open python-can bus
+    :param tag: this node's channel tag, unique on the host
+    :param hook: called as ``hook(msg, "tx" | "rx")`` for every frame (``--log-frames``)
+    """
+
+    def __init__(self, bus: can.BusABC, tag: str, hook: FrameHook | None = None) -> None:
+        self.bus = bus
+        self.tag = tag
+        self.hook = hook
+        #: frames sent and received (own echoes excluded)
+        self.sent = 0
+        self.received = 0
+        #: own echoes dropped
+        self.echoes = 0
+
+    def send(self, msg: can.Message) -> None:
+        """Send ``msg`` (tagged as this node's)."""
+        msg.channel = self.tag
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self.sent += 1
+        if self.hook is not None:
+            self.hook(msg, "tx")
+
+    def recv_all(self, timeout: float | None) -> list[can.Message]:
+        """Wait up to ``timeout`` seconds for a frame, then drain what else is queued.
+
+        :returns: the frames received, own echoes removed (possibly empty)
+        """
+        frames: list[can.Message] = []
+        msg = self.bus.recv(timeout)
+        while msg is not None:
+            if msg.channel == self.tag:
+                self.echoes += 1
+            else:
+                self.received += 1
+                frames.append(msg)
+                if self.hook is not None:
+                    self.hook(msg, "rx")
+            msg = self.bus.recv(0.0)
+        return frames
+
+    def shutdown(self) -> None:
+        """Close the bus; safe to call twice."""
+        self.bus.shutdown()
+
+
+def open_bus(namespace: argparse.Namespace, *, role: str,
+             accept_ids: Iterable[int] | None = None, hook: FrameHook | None = None,
+             announce: Callable[[str], None] | None = None) -> tuple[NodeBus, BusChoice]:
+    """Resolve and open the bus for the node ``role``; report the choice via ``announce``.
+
+    :param accept_ids: the 11-bit IDs this node consumes; on SocketCAN they become kernel
+        filters, so other traffic never reaches the process
+    :raises ConfigError: for refused bus settings
+    :raises BusUnavailableError: when the bus cannot be opened
+    """
+    choice = resolve_bus(namespace)
+    filters = None
+    if accept_ids is not None and choice.interface == "socketcan":
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in accept_ids]
+    bus = open_can_bus(choice, filters)
+    if announce is not None:
+        announce(f"{role}: bus {choice.describe()}")
+    return NodeBus(bus, f"wmr-{role}-{os.getpid()}", hook), choice

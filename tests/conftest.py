@@ -1,0 +1,28 @@
+"""Shared fixtures: a free UDP port per test for the host-local bus."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+
+
+def free_port() -> int:
+    """Return a UDP port nobody on this host is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@pytest.fixture
+def bus_port() -> int:
+    """A distinct udp_multicast port for this test (a bound port hears every group on it)."""
+    return free_port()
+
+
+@pytest.fixture(autouse=True)
+def _no_python_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Tests never pick up the developer's ~/.canrc or CAN_* environment."""
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path_factory.mktemp("home")))

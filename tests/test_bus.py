@@ -1,0 +1,128 @@
+"""The bus layer: flag resolution, host-local multicast, own-frame filtering, draining."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from drivers.bus import (DEFAULT_GROUP, HostLocalMulticastBus, add_bus_arguments,
+                         kernel_has_socketcan, open_bus, resolve_bus)
+from drivers.errors import BusUnavailableError, ConfigError
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_auto_falls_back_to_host_local_multicast_without_af_can() -> None:
+    if kernel_has_socketcan()[0] and Path("/sys/class/net/vcan0").exists():
+        pytest.skip("this kernel has vcan0: auto picks socketcan (tested in tests/vcan)")
+    choice = resolve_bus(parse())
+    assert choice.interface == "udp_multicast"
+    assert choice.channel == DEFAULT_GROUP
+    assert choice.reason.startswith("auto:")
+    assert "hop_limit" not in choice.kwargs
+
+
+def test_explicit_interface_flag_wins_over_python_can_config(monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    choice = resolve_bus(parse("-i", "udp_multicast", "--bus-kwargs", "port=45555"))
+    assert (choice.interface, choice.kwargs["port"]) == ("udp_multicast", 45555)
+
+
+def test_python_can_environment_is_honoured(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "wmr-test")
+    choice = resolve_bus(parse())
+    assert (choice.interface, choice.channel) == ("virtual", "wmr-test")
+    assert "configuration" in choice.reason
+
+
+def test_canrc_file_is_honoured(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / ".canrc").write_text("[default]\ninterface = virtual\nchannel = from-rc\n")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    choice = resolve_bus(parse())
+    assert (choice.interface, choice.channel) == ("virtual", "from-rc")
+
+
+def test_unknown_interface_in_environment_is_a_config_error(monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "no-such-interface")
+    with pytest.raises(ConfigError, match="python-can configuration"):
+        resolve_bus(parse())
+
+
+@pytest.mark.parametrize("hop_limit", [1, 2, 255])
+def test_nonzero_hop_limit_is_refused(hop_limit: int) -> None:
+    with pytest.raises(ConfigError, match="hop_limit=0"):
+        resolve_bus(parse("-i", "udp_multicast", "--bus-kwargs", f"hop_limit={hop_limit}"))
+
+
+def test_zero_hop_limit_is_accepted() -> None:
+    assert resolve_bus(parse("-i", "udp_multicast", "--bus-kwargs", "hop_limit=0")).kwargs == {
+        "port": 43113}
+
+
+def test_ipv6_group_is_refused_with_a_clear_error(bus_port: int) -> None:
+    with pytest.raises(BusUnavailableError, match="host-local multicast"):
+        HostLocalMulticastBus("ff15::1", bus_port)
+
+
+def test_nodes_hear_each_other_but_not_their_own_frames(bus_port: int) -> None:
+    ns = parse("--bus-kwargs", f"port={bus_port}")
+    a, _ = open_bus(ns, role="a")
+    b, _ = open_bus(ns, role="b")
+    try:
+        a.send(can.Message(arbitration_id=0x080, data=b"\x07\x00", is_extended_id=False))
+        got = b.recv_all(1.0)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x080, b"\x07\x00")]
+        assert a.recv_all(0.05) == []
+        assert a.echoes == 1 and a.received == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_recv_all_drains_every_queued_frame(bus_port: int) -> None:
+    ns = parse("--bus-kwargs", f"port={bus_port}")
+    a, _ = open_bus(ns, role="a")
+    b, _ = open_bus(ns, role="b")
+    try:
+        for i in range(50):
+            a.send(can.Message(arbitration_id=0x181, data=bytes([i] * 8), is_extended_id=False))
+        time.sleep(0.05)
+        got = b.recv_all(0.5)
+        assert [m.data[0] for m in got] == list(range(50))
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_distinct_ports_are_separate_buses(bus_port: int) -> None:
+    a, _ = open_bus(parse("--bus-kwargs", f"port={bus_port}"), role="a")
+    b, _ = open_bus(parse("--bus-kwargs", f"port={bus_port + 1}"), role="b")
+    try:
+        a.send(can.Message(arbitration_id=0x080, data=b"\x01\x00", is_extended_id=False))
+        assert b.recv_all(0.1) == []
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_shutdown_twice_is_safe(bus_port: int) -> None:
+    a, _ = open_bus(parse("--bus-kwargs", f"port={bus_port}"), role="a")
+    a.shutdown()
+    a.shutdown()
+
+
+def test_missing_socketcan_channel_says_how_to_create_it() -> None:
+    from drivers.bus import BusChoice, open_can_bus
+    with pytest.raises(BusUnavailableError, match="ip link add dev vcan9 type vcan"):
+        open_can_bus(BusChoice("socketcan", "vcan9", {}, "test"))
