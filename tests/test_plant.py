@@ -1,0 +1,245 @@
+"""The Plant facade in lock-step, and the scenarios it emulates."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from drivers.errors import ConfigError
+from drivers.protocol import ErrorBits, NmtCommand, NodeState
+from drivers.robot import RobotDescription, load_robot
+from plant_emulator.dynamics import COORDINATE_NAMES
+from plant_emulator.plant import Plant, Sample
+from plant_emulator.scenarios import (
+    DEFAULT_INITIAL_OFFSET,
+    SCENARIO_NAMES,
+    Payload,
+    initial_state,
+    load_scenario,
+)
+
+PERIOD_S = 1e-3
+ROBOT = load_robot()
+TRUTH_FIELDS = (*COORDINATE_NAMES, "phi1_dot", "theta_dot", "tau1", "tau2")
+
+
+def make_plant(name: str = "default", seed: int = 1, overrides: dict | None = None) -> Plant:
+    scenario = load_scenario(name, ROBOT, overrides)
+    x0 = initial_state((0.0, 0.0, 0.0), DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
+    plant = Plant(scenario, x0, PERIOD_S, seed)
+    plant.nmt(NmtCommand.ARM, 0)
+    return plant
+
+
+def lockstep(plant: Plant, cycles: int, torques: tuple[float, float] = (1.0, 1.5),
+             first_seq: int = 1) -> list[Sample]:
+    """Run ``cycles`` lock-step cycles (advance, sample, command); return the samples."""
+    samples = []
+    for seq in range(first_seq, first_seq + cycles):
+        plant.advance(plant.scenario.substeps)
+        samples.append(plant.sample(seq))
+        plant.command_torque(0, torques[0], True, seq)
+        plant.command_torque(1, torques[1], True, seq)
+    return samples
+
+
+@pytest.mark.parametrize("name", SCENARIO_NAMES)
+def test_every_scenario_runs_two_seconds_in_lockstep(name: str) -> None:
+    plant = make_plant(name)
+    plant.command_torque(0, 1.0, True, 0)
+    plant.command_torque(1, 1.5, True, 0)
+    samples = lockstep(plant, 2000)
+    truth = plant.truth()
+    assert plant.t == pytest.approx(2.0, abs=1e-12)
+    assert tuple(truth) == TRUTH_FIELDS and all(math.isfinite(v) for v in truth.values())
+    assert truth["phi1_dot"] > 5.0 and truth["theta_dot"] > 0.0  # moving, turning left
+    assert [s for _, s, _ in plant.node_states()] == [NodeState.ARMED] * 4
+    assert not [e for e in plant.pop_events() if e[0] != "INFO"]
+    fixes = [fix for s in samples for fix in s.pose_fixes]
+    assert 30 <= len(fixes) <= 41  # 20 Hz: sampled at seq 1, 50, 100, ..., 2000
+    if name == "ideal":
+        assert len(fixes) == 41 and fixes[-1].sample_seq == 2000
+        counts, velocity = samples[-1].encoders[0]
+        assert counts == round(truth["phi1"] * ROBOT.encoder.counts_per_rev / (2 * math.pi))
+        assert velocity == truth["phi1_dot"] and samples[-1].gyro == (truth["theta_dot"], 0)
+
+
+def test_ideal_pose_fix_is_the_true_axle_midpoint() -> None:
+    plant = make_plant("ideal")
+    fix = plant.sample(0).pose_fixes[0]
+    truth = plant.truth()
+    assert (fix.x, fix.y) == pytest.approx((0.5 * (truth["x1"] + truth["x2"]),
+                                            0.5 * (truth["y1"] + truth["y2"])), abs=1e-15)
+    assert (fix.x, fix.y, fix.theta) == pytest.approx((0.0, -0.3, math.radians(15)), abs=1e-15)
+
+
+def test_default_pose_fixes_arrive_30_cycles_after_sampling() -> None:
+    plant = make_plant("default")
+    released = [(seq, fix.sample_seq) for seq, s in enumerate(lockstep(plant, 1000), start=1)
+                for fix in s.pose_fixes]
+    assert released and all(seq == sample + 30 for seq, sample in released)
+
+
+def test_plant_is_deterministic_for_a_seed() -> None:
+    a, b, c = make_plant(seed=7), make_plant(seed=7), make_plant(seed=8)
+    runs = [lockstep(p, 500) for p in (a, b, c)]
+    assert runs[0] == runs[1] and a.truth() == b.truth()
+    assert [s.gyro for s in runs[0]] != [s.gyro for s in runs[2]]
+    assert a.truth() == c.truth()  # noise never touches the truth
+
+
+def test_applied_torque_never_exceeds_the_limit() -> None:
+    plant = make_plant("default")
+    lockstep(plant, 50, torques=(9.0, -40.0))
+    truth = plant.truth()
+    assert (truth["tau1"], truth["tau2"]) == pytest.approx((5.0, -5.0))
+    assert all(bits & ErrorBits.TORQUE_LIMITED for _, _, bits in plant.node_states()[:2])
+    names = [name for _, name, _ in plant.pop_events()]
+    assert names.count("drive_left.torque_limited") == 1
+
+
+def test_truth_reports_the_lagged_torque() -> None:
+    plant = make_plant("default")
+    plant.command_torque(0, 2.0, True, 0)
+    plant.advance(4)  # 1 ms with a 2 ms lag
+    assert plant.truth()["tau1"] == pytest.approx(2.0 * (1.0 - math.exp(-0.5)), rel=1e-12)
+
+
+def test_watchdog_stops_a_plant_whose_controller_fell_silent() -> None:
+    plant = make_plant("default")
+    lockstep(plant, 100)
+    plant.pop_events()
+    plant.advance(4 * 50)  # 50 ms since the last command: torque held until now
+    assert plant.truth()["tau1"] != 0.0
+    plant.advance(1)
+    assert (plant.truth()["tau1"], plant.truth()["tau2"]) == (0.0, 0.0)
+    states = plant.node_states()
+    assert [(s, b) for _, s, b in states[:2]] == [(NodeState.FAULT, ErrorBits.WATCHDOG)] * 2
+    assert ("ERROR", "drive_right.watchdog") in [e[:2] for e in plant.pop_events()]
+    plant.nmt(NmtCommand.CLEAR_FAULTS, 0)
+    plant.nmt(NmtCommand.ARM, 0)
+    lockstep(plant, 10, first_seq=200)
+    assert plant.truth()["tau1"] > 0.0
+    assert [s for _, s, _ in plant.node_states()] == [NodeState.ARMED] * 4
+
+
+def test_estop_latches_every_node_until_clear_faults() -> None:
+    plant = make_plant("default")
+    lockstep(plant, 10)
+    plant.estop(1, 1)
+    assert (plant.truth()["tau1"], plant.truth()["tau2"]) == (0.0, 0.0)
+    plant.nmt(NmtCommand.ARM, 0)
+    lockstep(plant, 10, first_seq=11)
+    assert plant.node_states() == [(n, NodeState.ESTOP, ErrorBits.ESTOP) for n in (2, 3, 4, 5)]
+    assert plant.truth()["tau1"] == 0.0
+    assert ("ERROR", "estop") in [e[:2] for e in plant.pop_events()]
+    plant.nmt(NmtCommand.CLEAR_FAULTS, 0)
+    assert plant.node_states() == [(n, NodeState.DISARMED, 0) for n in (2, 3, 4, 5)]
+
+
+def test_nmt_addresses_one_node_or_all() -> None:
+    plant = make_plant("default")
+    plant.nmt(NmtCommand.DISARM, 3)
+    assert [s for _, s, _ in plant.node_states()] == [NodeState.ARMED, NodeState.DISARMED,
+                                                      NodeState.ARMED, NodeState.ARMED]
+    plant.nmt(NmtCommand.DISARM, 1)  # the controller's id: not ours
+    assert plant.node_states()[0][1] == NodeState.ARMED
+
+
+def test_payload_changes_the_dynamics_with_continuous_velocity() -> None:
+    plant = make_plant("ideal", overrides={"payloads": [{"t_s": 0.5, "mass_kg": 10.0}]})
+    plant.command_torque(0, 2.0, True, 0)
+    plant.command_torque(1, 2.0, True, 0)
+
+    def speed_after_one_cycle(seq: int) -> tuple[float, float]:
+        before = plant.truth()["phi1_dot"]
+        lockstep(plant, 1, torques=(2.0, 2.0), first_seq=seq)
+        return before, plant.truth()["phi1_dot"]
+
+    lockstep(plant, 498, torques=(2.0, 2.0))
+    w0, w1 = speed_after_one_cycle(499)
+    w2, w3 = speed_after_one_cycle(500)  # the payload lands at its end
+    w4, w5 = speed_after_one_cycle(501)
+    a1 = ROBOT.robot.a1
+    assert (w3 - w2) == pytest.approx(w1 - w0, rel=1e-9)
+    assert (w5 - w4) == pytest.approx((w1 - w0) * a1 / (a1 + 10.0), rel=1e-9)
+    assert ("INFO", "payload") in [e[:2] for e in plant.pop_events()]
+    assert plant.true_parameters()["m_c"] == 20.0  # at the start
+
+
+def test_true_parameters_are_the_truth_not_the_nominal() -> None:
+    plant = make_plant("mismatch")
+    params = plant.true_parameters()
+    assert tuple(params) == ("m_c", "m_w", "m_prime", "r", "b", "d", "w", "l")
+    assert (params["m_c"], params["m_w"], params["m_prime"]) == pytest.approx((26.0, 1.3, 0.65))
+    assert plant.scenario.nominal.robot.m_c == 20.0
+
+
+def test_plant_rejects_a_bad_initial_state() -> None:
+    scenario = load_scenario("ideal", ROBOT)
+    with pytest.raises(ValueError, match="initial_state of length 7"):
+        Plant(scenario, [0.0] * 6, PERIOD_S, 0)
+    with pytest.raises(ValueError, match="wheel 0"):
+        make_plant().command_torque(2, 0.0, True, 0)
+
+
+# --- scenarios -----------------------------------------------------------------------------
+
+
+def test_ideal_scenario_removes_every_effect() -> None:
+    scenario = load_scenario("ideal", ROBOT)
+    truth = scenario.truth
+    assert scenario.ideal and scenario.nominal == ROBOT and truth.robot == ROBOT.robot
+    assert (truth.drives.torque_lag_s, truth.drives.viscous_Nms, truth.drives.coulomb_Nm) == (
+        0.0, 0.0, 0.0)
+    assert truth.gyro.noise_density == truth.gyro.bias_initial == truth.gyro.resolution == 0.0
+    assert truth.pose_sensor.latency_s == truth.pose_sensor.dropout_prob == 0.0
+    assert truth.pose_sensor.rate_hz == ROBOT.pose_sensor.rate_hz
+
+
+def test_mismatch_scales_every_inertia_by_thirty_percent() -> None:
+    truth = load_scenario("mismatch", ROBOT).truth.robot
+    for name in ("a1", "a2", "a3"):
+        assert getattr(truth, name) == pytest.approx(1.3 * getattr(ROBOT.robot, name))
+
+
+def test_payload_scenario_adds_ten_kilograms_at_twenty_seconds() -> None:
+    scenario = load_scenario("payload", ROBOT)
+    assert scenario.payloads == (Payload(20.0, 10.0),) and scenario.truth == ROBOT
+
+
+def test_scenario_overrides_apply_to_truth_and_nominal() -> None:
+    scenario = load_scenario("default", ROBOT, {
+        "substeps": 8, "truth": {"drives": {"coulomb_Nm": 0.1}},
+        "nominal": {"robot": {"m_c": 22.0}}})
+    assert scenario.substeps == 8
+    assert scenario.truth.drives.coulomb_Nm == 0.1 and scenario.truth.robot.m_c == 20.0
+    assert scenario.nominal.robot.m_c == 22.0 and isinstance(scenario.nominal, RobotDescription)
+
+
+@pytest.mark.parametrize("name, overrides, message", [
+    ("fast", None, 'unknown scenario "fast"'),
+    ("default", {"subteps": 4}, 'unknown key "scenario.subteps"'),
+    ("default", {"substeps": 2}, '"scenario.substeps" to be an integer >= 4'),
+    ("default", {"mass_scale": 1.5}, '"scenario.mass_scale" applies to scenario "mismatch"'),
+    ("default", {"truth": {"robot": {"mc": 1.0}}}, 'unknown key "scenario.truth.robot.mc"'),
+    ("default", {"truth": {"wheels": {}}}, 'unknown key "scenario.truth.wheels"'),
+    ("default", {"nominal": {"robot": {"m_c": -1.0}}}, "robot.m_c must be positive"),
+    ("payload", {"payloads": [{"t_s": 1.0, "kg": 1.0}]}, 'unknown key "scenario.payloads.kg"'),
+])
+def test_bad_scenario_configuration_names_the_key(
+    name: str, overrides: dict | None, message: str
+) -> None:
+    with pytest.raises(ConfigError, match=message) as error:
+        load_scenario(name, ROBOT, overrides)
+    assert "\n" not in str(error.value)
+
+
+def test_initial_offset_is_in_the_reference_start_frame() -> None:
+    params = ROBOT.robot
+    x = initial_state((1.0, 2.0, math.pi / 2), DEFAULT_INITIAL_OFFSET, params)
+    midpoint = (x[0] + params.b * math.sin(x[2]), x[1] - params.b * math.cos(x[2]))
+    assert midpoint == pytest.approx((1.3, 2.0))  # right of a robot facing +y is +x
+    assert x[2] == pytest.approx(math.pi / 2 + math.radians(15))
+    assert x[5:] == [0.0, 0.0]
