@@ -1,0 +1,569 @@
+"""Tests of the MCAP log writer, the channel schemas and the reader (logs/)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType
+
+import logs.writer
+from drivers.errors import WmrError
+from logs.reader import LogFileError, read_messages, read_topic_table, validate_log
+from logs.schemas import (
+    SCHEMAS,
+    TOPICS,
+    frame_transform,
+    line_strip_scene,
+    log_message,
+    pose_in_frame,
+)
+from logs.writer import CHUNK_BYTES, LogWriter, encode_message, recover
+
+SCHEMA_DIR = Path(__file__).resolve().parents[1] / "logs" / "schemas"
+
+
+def sample_messages(seq: int) -> dict[str, dict[str, Any]]:
+    """One valid message for every wmr-hil topic, deterministic in ``seq``."""
+    t = seq * 1e-3
+    rng = np.random.default_rng(seq)
+
+    def numbers(n: int) -> list[float]:
+        return [float(value) for value in rng.normal(size=n)]
+
+    x1, y1, x2, y2, x3, y3, theta, phi1, phi2, phi1_dot, theta_dot, tau1, tau2 = numbers(13)
+    return {
+        "/plant/truth": {
+            "seq": seq, "t": t, "x1": x1, "y1": y1, "x2": x2, "y2": y2, "x3": x3, "y3": y3,
+            "theta1": theta, "theta2": theta, "theta3": theta, "phi1": phi1, "phi2": phi2,
+            "phi1_dot": phi1_dot, "theta_dot": theta_dot, "tau1": tau1, "tau2": tau2,
+            "t_plant": t,
+        },
+        "/control/cycle": {
+            "seq": seq, "t": t, "period_us": 1000.0, "lateness_us": 12.5, "compute_us": 300.0,
+            "sensor_wait_us": 80.0, "deadline_miss": seq % 7 == 0, "latency_us": 400.0,
+            "skipped": int(seq % 7 == 0), "tau1_cmd": tau1, "tau2_cmd": tau2,
+        },
+        "/control/reference": dict(
+            {"seq": seq, "t": t},
+            **dict(zip(["x1r", "y1r", "x2r", "y2r", "x3r", "y3r", "theta_r", "phi1_r", "phi2_r",
+                        "phi1_c", "theta_c", "x_mr", "y_mr"], numbers(13), strict=True)),
+        ),
+        "/estimator/state": {"seq": seq, "t": t, "x": x1, "y": y1, "theta": theta,
+                             "P": numbers(9), "v": 0.3, "omega": 0.2, "gyro_bias": 1e-3,
+                             "valid": True, "predict_only": False},
+        "/control/command": {"seq": seq, "t": t, "tau1_cmd": tau1, "tau2_cmd": tau2,
+                             "tau1_sent": tau1, "tau2_sent": tau2, "saturated": False,
+                             "controller": "hierarchical"},
+        "/control/internal": {"seq": seq, "t": t, "diagnostics": {
+            "s1": x1, "s2": y1, "a_hat1": 22.0, "a_hat2": 5.0, "a_hat3": 6.5, "det_B2": x2}},
+        "/estimator/innovation": {"seq": seq, "t": t, "sensor": "pose_fix",
+                                  "innovation": numbers(3), "S": numbers(9), "nis": 1.5,
+                                  "accepted": True},
+        "/drives/state": {"seq": seq, "t": t, "node": 1, "state": 2, "error": 0},
+        "/bus/heartbeat": {"t": t, "node": 2, "state": 2, "error": 0},
+        "/bus/rejections": {"t": t, "reason": "bad_dlc", "frame_id": 0x181,
+                            "text": 'Expected DLC 8 for "ENCODER_L", but got 6', "count": 3},
+        "/can/frames": {"t": t, "id": 0x201, "dlc": 4, "data": "0a0b0c0d", "direction": "tx",
+                        "is_error": False, "is_remote": False, "is_extended": False},
+        "/pose/truth": pose_in_frame(seq * 1_000_000, x1, y1, theta),
+        "/pose/estimate": pose_in_frame(seq * 1_000_000, x1, y1, theta),
+        "/pose/reference": pose_in_frame(seq * 1_000_000, x2, y2, theta),
+        "/tf": frame_transform(seq * 1_000_000, x1, y1, theta),
+        "/scene/reference_path": line_strip_scene(seq * 1_000_000, [(0.0, 0.0), (1.0, 0.5)]),
+        "/events": log_message(seq * 1_000_000, "warning", "controller", "deadline missed"),
+    }
+
+
+def write_cycles(path: Path, cycles: range, budget_s: float = 1.0, **kwargs: Any) -> None:
+    """Write every topic of :func:`sample_messages` once per cycle at 1 kHz log time."""
+    with LogWriter(path, **kwargs) as writer:
+        channels = {topic: writer.channel(topic) for topic in TOPICS}
+        for seq in cycles:
+            for topic, message in sample_messages(seq).items():
+                writer.write(channels[topic], seq * 1_000_000, message)
+            writer.service(budget_s)
+
+
+def validator(schema: dict[str, Any]) -> jsonschema.protocols.Validator:
+    cls = jsonschema.validators.validator_for(schema)
+    cls.check_schema(schema)
+    return cls(schema)
+
+
+# --- schemas ----------------------------------------------------------------------------------
+
+
+def test_every_topic_of_the_contract_has_a_schema() -> None:
+    contract = {"/plant/truth", "/control/cycle", "/control/reference", "/estimator/state",
+                "/pose/truth", "/pose/estimate", "/pose/reference", "/events", "/tf",
+                "/control/command", "/control/internal", "/estimator/innovation",
+                "/drives/state", "/bus/heartbeat", "/bus/rejections", "/can/frames",
+                "/scene/reference_path"}
+    assert set(TOPICS) == contract
+    assert all(topic.schema_name in SCHEMAS for topic in TOPICS.values())
+
+
+def test_design_fields_lead_every_schema_and_are_required() -> None:
+    design = {
+        "wmr_hil.PlantTruth": "seq t x1 y1 x2 y2 x3 y3 theta1 theta2 theta3 phi1 phi2 "
+                              "phi1_dot theta_dot tau1 tau2",
+        "wmr_hil.ControlCycle": "seq t period_us lateness_us compute_us sensor_wait_us "
+                                "deadline_miss tau1_cmd tau2_cmd",
+        "wmr_hil.ControlReference": "seq t x1r y1r x2r y2r x3r y3r theta_r phi1_r phi2_r "
+                                    "phi1_c theta_c",
+        "wmr_hil.EstimatorState": "seq t x y theta P",
+    }
+    for name, fields in design.items():
+        definition = SCHEMAS[name].definition
+        assert list(definition["properties"])[:len(fields.split())] == fields.split()
+        assert set(fields.split()) <= set(definition["required"])
+
+
+@pytest.mark.parametrize("name", ["foxglove.PoseInFrame", "foxglove.FrameTransform",
+                                  "foxglove.SceneUpdate", "foxglove.Log"])
+def test_foxglove_schemas_are_registered_verbatim(name: str) -> None:
+    assert SCHEMAS[name].data == (SCHEMA_DIR / f"{name}.json").read_bytes()
+    assert "MIT" in (SCHEMA_DIR / "SOURCE.txt").read_text()
+
+
+@pytest.mark.parametrize("topic", sorted(TOPICS))
+def test_sample_message_validates_against_its_topic_schema(topic: str) -> None:
+    message = json.loads(encode_message(sample_messages(3)[topic]))
+    validator(SCHEMAS[TOPICS[topic].schema_name].definition).validate(message)
+
+
+@pytest.mark.parametrize("topic", [t for t, spec in TOPICS.items()
+                                   if spec.schema_name.startswith("wmr_hil.")])
+def test_wmr_schemas_reject_missing_and_unknown_fields(topic: str) -> None:
+    schema = validator(SCHEMAS[TOPICS[topic].schema_name].definition)
+    message = sample_messages(3)[topic]
+    missing = dict(message)
+    del missing["t"]
+    assert not schema.is_valid(missing)
+    assert not schema.is_valid(dict(message, unexpected=1.0))
+
+
+def test_pose_helper_turns_yaw_into_a_unit_quaternion_and_ns_into_sec_nsec() -> None:
+    pose = pose_in_frame(2_500_000_001, 1.0, 2.0, np.pi / 2)
+    assert pose["timestamp"] == {"sec": 2, "nsec": 500_000_001}
+    assert pose["frame_id"] == "world"
+    q = pose["pose"]["orientation"]
+    assert (q["x"], q["y"]) == (0.0, 0.0)
+    assert q["z"] == pytest.approx(np.sqrt(0.5)) and q["w"] == pytest.approx(np.sqrt(0.5))
+    transform = frame_transform(0, 1.0, 2.0, np.pi)
+    assert (transform["parent_frame_id"], transform["child_frame_id"]) == ("world", "base_link")
+    assert transform["rotation"]["w"] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_log_message_rejects_an_unknown_level() -> None:
+    assert log_message(0, 4, "plant", "x")["level"] == 4
+    with pytest.raises(ValueError, match="Expected a log level .* but got 'loud'"):
+        log_message(0, "loud", "plant", "x")
+
+
+# --- writer -----------------------------------------------------------------------------------
+
+
+def test_finished_file_reads_with_crcs_validated_indexed_and_linearly(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_cycles(path, range(500))
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 500 * len(TOPICS)
+        assert len(summary.chunk_indexes) > 1
+        indexed = [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages()]
+    with open(path, "rb") as stream:  # validates the data section CRC too
+        linear = [(c.topic, m.log_time, m.data) for _, c, m in
+                  NonSeekingReader(stream, validate_crcs=True).iter_messages()]
+    assert indexed == linear
+    assert {schema.encoding for schema in summary.schemas.values()} == {"jsonschema"}
+    assert {channel.message_encoding for channel in summary.channels.values()} == {"json"}
+
+
+def test_every_logged_message_validates_against_the_schema_in_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_cycles(path, range(20))
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        validators: dict[int, jsonschema.protocols.Validator] = {}
+        topics = set()
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None
+            if schema.id not in validators:
+                assert schema.data == SCHEMAS[schema.name].data
+                validators[schema.id] = validator(json.loads(schema.data))
+            validators[schema.id].validate(json.loads(message.data))
+            topics.add(channel.topic)
+    assert topics == set(TOPICS)
+    assert validate_log(path) == {topic: 20 for topic in TOPICS}
+
+
+def test_validate_log_names_the_first_message_off_its_schema(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with LogWriter(path) as writer:
+        channel = writer.channel("/control/cycle")
+        writer.write(channel, 0, sample_messages(0)["/control/cycle"])
+        writer.write(channel, 1_000_000, dict(sample_messages(1)["/control/cycle"],
+                                              bogus_us=3.0))
+    with pytest.raises(LogFileError, match=r'"/control/cycle" at log time 1000000 ns .* '
+                                           r"schema \"wmr_hil.ControlCycle\", but .*"
+                                           r"'bogus_us' was unexpected") as error:
+        validate_log(path)
+    assert "\n" not in str(error.value)
+
+
+def test_header_profile_and_metadata_are_written(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with LogWriter(path, metadata={"run": {"seed": "7", "rate_hz": "1000"}}):
+        pass
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        assert reader.get_header().profile == "wmr-hil"
+        assert [(m.name, m.metadata) for m in reader.iter_metadata()] == [
+            ("run", {"seed": "7", "rate_hz": "1000"})]
+
+
+def test_same_writes_give_byte_identical_files_whatever_the_service_budget(
+        tmp_path: Path) -> None:
+    write_cycles(tmp_path / "a.mcap", range(1500), budget_s=0.0, metadata={"run": {"k": "v"}})
+    write_cycles(tmp_path / "b.mcap", range(1500), budget_s=1.0, metadata={"run": {"k": "v"}})
+    assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
+
+
+def test_write_only_queues_and_service_serialises(tmp_path: Path) -> None:
+    with LogWriter(tmp_path / "run.mcap") as writer:
+        channel = writer.channel("/bus/heartbeat")
+        for k in range(10):
+            writer.write(channel, k, {"t": k * 1e-3, "node": 1, "state": 2, "error": 0})
+        assert writer.backlog == 10
+        writer.service(0.0)
+        assert writer.backlog == 9  # a zero budget still makes progress
+        writer.flush()
+        assert writer.backlog == 0
+    assert len(list(read_messages(tmp_path / "run.mcap"))) == 10
+
+
+def chunk_indexes(path: Path) -> list[Any]:
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    return sorted(summary.chunk_indexes, key=lambda chunk: chunk.chunk_start_offset)
+
+
+def test_a_chunk_spans_less_than_chunk_flush_s_of_log_time(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with LogWriter(path, chunk_flush_s=0.1) as writer:  # ~60 B per ms: the size rule is idle
+        channel = writer.channel("/bus/heartbeat")
+        for k in range(3000):
+            writer.write(channel, k * 1_000_000, {"t": k * 1e-3, "node": 1, "state": 2,
+                                                  "error": 0})
+            writer.service(1.0)
+    chunks = chunk_indexes(path)
+    assert max(chunk.message_end_time - chunk.message_start_time for chunk in chunks) < 1e8
+    assert len(chunks) == 30
+    assert max(chunk.uncompressed_size for chunk in chunks) < CHUNK_BYTES / 2
+
+
+def test_a_chunk_is_closed_when_its_records_reach_chunk_bytes(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_cycles(path, range(1000))  # ~4 kB per ms: the time rule is idle
+    chunks = chunk_indexes(path)
+    biggest_record = max(len(schema.data) for schema in SCHEMAS.values()) + 100
+    assert len(chunks) > 10
+    for chunk in chunks[:-1]:
+        assert CHUNK_BYTES <= chunk.uncompressed_size < CHUNK_BYTES + biggest_record
+        assert chunk.message_end_time - chunk.message_start_time < 2.5e8
+
+
+def test_channel_is_registered_once_and_rejects_another_schema(tmp_path: Path) -> None:
+    with LogWriter(tmp_path / "run.mcap") as writer:
+        first = writer.channel("/pose/estimate")
+        assert writer.channel("/pose/estimate") == first
+        assert writer.channel("/pose/estimate", "foxglove.PoseInFrame") == first
+        assert writer.channel("/pose/filtered", "foxglove.PoseInFrame") != first
+        with pytest.raises(ValueError, match='schema "foxglove.PoseInFrame" for topic'):
+            writer.channel("/pose/estimate", "foxglove.Log")
+        with pytest.raises(ValueError, match='got topic "/nope" and no schema'):
+            writer.channel("/nope")
+        with pytest.raises(ValueError, match='but got "foxglove.Nope"'):
+            writer.channel("/nope", "foxglove.Nope")
+    with open(tmp_path / "run.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    assert len(summary.schemas) == 1 and len(summary.channels) == 2
+
+
+def test_event_writes_a_foxglove_log_on_events(tmp_path: Path) -> None:
+    with LogWriter(tmp_path / "run.mcap") as writer:
+        writer.event(1_000_000_000, "error", "plant", "E-STOP latched")
+    [(topic, log_time, message)] = list(read_messages(tmp_path / "run.mcap"))
+    assert (topic, log_time) == ("/events", 1_000_000_000)
+    assert message == {"timestamp": {"sec": 1, "nsec": 0}, "level": 4, "name": "plant",
+                       "message": "E-STOP latched", "file": "", "line": 0}
+
+
+def test_close_is_idempotent_and_write_after_close_fails(tmp_path: Path) -> None:
+    writer = LogWriter(tmp_path / "run.mcap")
+    channel = writer.channel("/events")
+    writer.close()
+    writer.close()
+    assert writer.closed
+    with pytest.raises(ValueError, match="is closed"):
+        writer.write(channel, 0, {})
+
+
+def test_write_rejects_an_unknown_channel_id(tmp_path: Path) -> None:
+    with (LogWriter(tmp_path / "run.mcap") as writer,
+          pytest.raises(ValueError, match="Expected a channel id .* but got 99")):
+        writer.write(99, 0, {})
+
+
+def test_unserialisable_message_is_dropped_with_an_error_naming_its_topic(
+        tmp_path: Path) -> None:
+    with LogWriter(tmp_path / "run.mcap") as writer:
+        channel = writer.channel("/bus/heartbeat")
+        writer.write(channel, 5, {"t": object()})
+        writer.write(channel, 6, {"t": 0.0, "node": 1, "state": 2, "error": 0})
+        with pytest.raises(TypeError, match='"/bus/heartbeat" at log time 5 ns'):
+            writer.service(1.0)
+    assert [log_time for _, log_time, _ in read_messages(tmp_path / "run.mcap")] == [6]
+
+
+def test_encoding_is_compact_sorted_and_accepts_numpy() -> None:
+    message = {"b": np.float64(1.5), "a": np.int64(2), "c": np.arange(2.0), "d": True}
+    assert encode_message(message) == b'{"a":2,"b":1.5,"c":[0.0,1.0],"d":true}'
+
+
+def test_non_finite_numbers_are_logged_as_null_and_read_as_nan(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with LogWriter(path) as writer:
+        channel = writer.channel("/estimator/state")
+        writer.write(channel, 0, {"seq": 0, "t": 0.0, "x": float("nan"), "y": float("inf"),
+                                  "theta": 0.0, "P": [float("nan")] * 9, "v": 0.0,
+                                  "omega": 0.0, "gyro_bias": 0.0, "valid": False,
+                                  "predict_only": False})
+    [(_, _, message)] = list(read_messages(path))
+    assert message["x"] is None and message["y"] is None
+    validator(SCHEMAS["wmr_hil.EstimatorState"].definition).validate(message)
+    table = read_topic_table(path, "/estimator/state")
+    assert np.isnan(table["x"][0]) and np.isnan(table["P"]).all()
+
+
+def test_unwritable_path_is_a_one_line_log_file_error(tmp_path: Path) -> None:
+    with pytest.raises(LogFileError, match="Cannot create log file") as error:
+        LogWriter(tmp_path / "missing" / "run.mcap")
+    assert "\n" not in str(error.value)
+
+
+# --- crash safety and recovery ----------------------------------------------------------------
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    from logs.writer import LogWriter
+    writer = LogWriter(sys.argv[1])
+    channel = writer.channel("/control/cycle")
+    start = time.perf_counter()
+    for seq in range(100_000):
+        time.sleep(max(0.0, start + seq * 1e-3 - time.perf_counter()))
+        writer.write(channel, seq * 1_000_000, {
+            "seq": seq, "t": seq * 1e-3, "period_us": 1000.0, "lateness_us": 0.0,
+            "compute_us": 0.0, "sensor_wait_us": 0.0, "deadline_miss": False,
+            "tau1_cmd": 0.1, "tau2_cmd": -0.1})
+        writer.service(0.0005)
+        if seq % 10 == 0:
+            print(seq, flush=True)
+""")
+
+
+def run_and_kill_child(path: Path, kill_after_seq: int) -> int:
+    """Run a 1 kHz writer, SIGKILL it once it passed ``kill_after_seq``; return its last seq."""
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE,
+                             text=True, cwd=Path(__file__).resolve().parents[1])
+    assert child.stdout is not None
+    last = -1
+    try:
+        for line in child.stdout:
+            last = int(line)
+            if last >= kill_after_seq:
+                break
+    finally:
+        os.kill(child.pid, signal.SIGKILL)
+        rest, _ = child.communicate(timeout=10)
+    lines = rest.split()
+    return int(lines[-1]) if lines else last
+
+
+def test_sigkill_loses_at_most_one_second_and_leaves_a_linearly_readable_file(
+        tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    last_seq = run_and_kill_child(path, kill_after_seq=2000)
+    assert last_seq >= 2000
+    seqs = []
+    with open(path, "rb") as stream:  # mcap's own linear reader, CRCs on
+        try:
+            for record in StreamReader(stream, validate_crcs=True).records:
+                if isinstance(record, Message):
+                    seqs.append(json.loads(record.data)["seq"])
+        except EndOfFile:
+            pass  # the torn tail of an unfinished file
+    assert seqs == list(range(len(seqs)))
+    assert last_seq - seqs[-1] <= 1000
+    assert [m["seq"] for _, _, m in read_messages(path)] == seqs
+
+    recovered = tmp_path / "recovered.mcap"
+    assert recover(path, recovered) == len(seqs)
+    with open(recovered, "rb") as stream:
+        summary = make_reader(stream, validate_crcs=True).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == len(seqs)
+
+
+def test_recover_rewrites_a_torn_file_as_an_indexed_one_with_the_same_messages(
+        tmp_path: Path) -> None:
+    finished = tmp_path / "finished.mcap"
+    write_cycles(finished, range(400))
+    data = finished.read_bytes()
+    with open(finished, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    third_chunk = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[2]
+    torn = tmp_path / "torn.mcap"  # as a killed writer leaves it: cut inside the third chunk
+    torn.write_bytes(data[:third_chunk.chunk_start_offset + third_chunk.chunk_length // 2])
+
+    survivors = list(read_messages(torn))
+    assert 0 < len(survivors) < 400 * len(TOPICS)
+    assert survivors == list(read_messages(finished))[:len(survivors)]
+
+    recovered = tmp_path / "recovered.mcap"
+    assert recover(torn, recovered) == len(survivors)
+    with open(recovered, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        assert reader.get_header().profile == "wmr-hil"
+    assert list(read_messages(recovered)) == survivors
+
+
+def test_recover_refuses_to_overwrite_its_source(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_cycles(path, range(2))
+    with pytest.raises(ValueError, match="other than the source"):
+        recover(path, path)
+
+
+# --- reader -----------------------------------------------------------------------------------
+
+
+def test_topic_table_has_typed_columns_sorted_by_seq(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with LogWriter(path) as writer:
+        cycle = writer.channel("/control/cycle")
+        internal = writer.channel("/control/internal")
+        for seq in (2, 0, 1):
+            writer.write(cycle, seq, sample_messages(seq)["/control/cycle"])
+            message = sample_messages(seq)["/control/internal"]
+            if seq == 1:
+                message["diagnostics"] = {}
+            writer.write(internal, seq, message)
+    table = read_topic_table(path, "/control/cycle")
+    assert table["seq"].tolist() == [0, 1, 2] and table["seq"].dtype == np.int64
+    assert table["log_time_ns"].tolist() == [0, 1, 2]
+    assert table["deadline_miss"].dtype == bool and table["deadline_miss"].tolist()[0]
+    assert table["period_us"].dtype == float
+    internal_table = read_topic_table(path, "/control/internal")
+    assert np.isnan(internal_table["diagnostics.det_B2"][1])
+    assert internal_table["diagnostics.det_B2"][0] == sample_messages(0)[
+        "/control/internal"]["diagnostics"]["det_B2"]
+
+
+def test_topic_table_of_a_matrix_field_is_two_dimensional(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_cycles(path, range(5))
+    table = read_topic_table(path, "/estimator/state")
+    assert table["P"].shape == (5, 9)
+    assert table["P"][3].tolist() == sample_messages(3)["/estimator/state"]["P"]
+    assert read_topic_table(path, "/pose/estimate")["pose.position.x"].shape == (5,)
+
+
+def test_topic_table_of_an_absent_topic(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_cycles(path, range(2))
+    with LogWriter(path):
+        pass
+    empty = read_topic_table(path, "/control/cycle")
+    assert set(empty) == {"log_time_ns", *SCHEMAS["wmr_hil.ControlCycle"].definition[
+        "properties"]}
+    assert all(len(column) == 0 for column in empty.values())
+    with pytest.raises(LogFileError, match='no messages on topic "/other"'):
+        read_topic_table(path, "/other")
+
+
+def flip_a_byte_in_the_first_chunk(path: Path) -> None:
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    chunk = min(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    data = bytearray(path.read_bytes())
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def make_nothing(path: Path) -> None:
+    """Leave ``path`` missing."""
+
+
+def make_csv(path: Path) -> None:
+    path.write_text("timestamp,x\n0,1\n")
+
+
+def make_empty(path: Path) -> None:
+    path.write_bytes(b"")
+
+
+def make_damaged_lz4(path: Path) -> None:
+    write_cycles(path, range(300))
+    flip_a_byte_in_the_first_chunk(path)
+
+
+def make_damaged_uncompressed(path: Path) -> None:
+    original = logs.writer.COMPRESSION
+    logs.writer.COMPRESSION = CompressionType.NONE
+    try:
+        write_cycles(path, range(300))
+    finally:
+        logs.writer.COMPRESSION = original
+    flip_a_byte_in_the_first_chunk(path)
+
+
+@pytest.mark.parametrize("make, message", [
+    (make_nothing, "does not exist"),
+    (make_csv, "is not an MCAP file"),
+    (make_empty, "is not an MCAP file"),
+    (make_damaged_lz4, "is damaged: (LZ4F_decompress failed|crc validation failed)"),
+    (make_damaged_uncompressed, "is damaged: crc validation failed in Chunk"),
+])
+def test_reader_errors_are_one_line_log_file_errors(
+        tmp_path: Path, make: Callable[[Path], None], message: str) -> None:
+    path = tmp_path / "bad.mcap"
+    make(path)
+    with pytest.raises(LogFileError, match=message) as error:
+        list(read_messages(path))
+    assert "\n" not in str(error.value) and str(path) in str(error.value)
+    assert isinstance(error.value, WmrError) and isinstance(error.value, OSError)
