@@ -1,0 +1,364 @@
+"""Tests of controller.estimator.PoseEKF on seeded synthetic runs.
+
+The truth is plant_emulator.dynamics.ReducedAppellModel (nominal robot) driven by wheel
+torques from a wheel-speed P loop that follows a (v, omega) profile. Sensors are simulated
+here from the specs in drivers/robot.py: quantised encoders whose wheels slip at the
+intensity the filter's model declares, a gyro with white noise, bias random walk,
+quantisation and range, and pose fixes at 20 Hz with noise, latency, dropouts and outliers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from controller.estimator import (
+    SLIP_VARIANCE_PER_RAD,
+    UNMODELLED_VARIANCE_PER_S,
+    Estimate,
+    PoseEKF,
+    PoseFix,
+    wrap_angle,
+)
+from drivers.robot import DriveSpec, EncoderSpec, GyroSpec, PoseSensorSpec, RobotParams
+from plant_emulator.dynamics import ReducedAppellModel, midpoint_pose, state_from_midpoint
+
+PERIOD_S = 1.0e-3
+ROBOT = RobotParams()
+ENCODER = EncoderSpec()
+GYRO = GyroSpec()
+POSE = PoseSensorSpec()
+SPEED_GAIN_NMS = 5.0  # wheel-speed P gain of the test's driver loop [N m s/rad]
+
+Profile = Callable[[float], tuple[float, float]]
+
+
+def wavy_profile(t: float) -> tuple[float, float]:
+    """Forward speed [m/s] and yaw rate [rad/s] of a meandering drive with stops of turning."""
+    return 0.5 + 0.3 * math.sin(0.4 * t), 0.8 * math.sin(0.25 * t)
+
+
+def circle_profile(t: float) -> tuple[float, float]:
+    """A circle of radius 0.5 m at 0.5 m/s: the heading passes ±pi every 6.3 s."""
+    return 0.5, 1.0
+
+
+@dataclass
+class SimRun:
+    """One simulated run: truth and the sensor data the controller receives, per cycle."""
+
+    truth: np.ndarray  # (n, 3) axle midpoint x, y [m], unwrapped theta [rad] at seq = index
+    wheels: list[tuple[float, float] | None]
+    gyro: list[float | None]
+    arrivals: list[list[PoseFix]]  # fixes that arrive at each cycle
+    gyro_bias: list[float] = field(default_factory=list)  # true gyro bias [rad/s]
+    outlier_sample_seqs: list[int] = field(default_factory=list)
+
+
+def simulate(
+    seed: int,
+    duration_s: float,
+    profile: Profile = wavy_profile,
+    *,
+    pose: PoseSensorSpec = POSE,
+    blackout_s: tuple[float, float] | None = None,
+    outlier_at_s: float | None = None,
+    theta0: float = 0.3,
+) -> SimRun:
+    """Simulate the robot and its sensors (see the module docstring); deterministic per seed."""
+    rng = np.random.default_rng(seed)
+    model = ReducedAppellModel(ROBOT)
+    limit = DriveSpec().torque_limit_Nm
+    q = ENCODER.rad_per_count
+    n = int(round(duration_s / PERIOD_S))
+    fix_every = int(round(1.0 / (pose.rate_hz * PERIOD_S)))
+    latency = int(round(pose.latency_s / PERIOD_S))
+    state = state_from_midpoint(0.2, -0.1, theta0, ROBOT)
+    slip = np.zeros(2)
+    bias = rng.normal(0.0, GYRO.bias_initial)
+    truth = np.empty((n, 3))
+    run = SimRun(truth, [], [], [[] for _ in range(n)])
+    last_phi = np.array(state[3:5])
+    for k in range(n):
+        t = k * PERIOD_S
+        if k > 0:
+            v_ref, w_ref = profile(t)
+            phi1_dot, theta_dot = state[5], state[6]
+            phi2_dot = phi1_dot + 2.0 * ROBOT.b / ROBOT.r * theta_dot
+            ref1 = (v_ref - ROBOT.b * w_ref) / ROBOT.r
+            ref2 = (v_ref + ROBOT.b * w_ref) / ROBOT.r
+            u = [
+                float(np.clip(SPEED_GAIN_NMS * (ref1 - phi1_dot), -limit, limit)),
+                float(np.clip(SPEED_GAIN_NMS * (ref2 - phi2_dot), -limit, limit)),
+            ]
+            state = model.rk4_step(t - PERIOD_S, state, u, PERIOD_S)
+        truth[k] = midpoint_pose(state, ROBOT)
+        phi = np.array(state[3:5])
+        slip += rng.normal(0.0, 1.0, 2) * np.sqrt(
+            SLIP_VARIANCE_PER_RAD * np.abs(phi - last_phi) + UNMODELLED_VARIANCE_PER_S * PERIOD_S
+        )
+        last_phi = phi
+        counts = np.round((phi + slip) / q)
+        run.wheels.append((float(counts[0] * q), float(counts[1] * q)))
+        bias += rng.normal(0.0, GYRO.bias_random_walk * math.sqrt(PERIOD_S))
+        run.gyro_bias.append(bias)
+        rate = state[6] + bias + rng.normal(0.0, GYRO.noise_density / math.sqrt(PERIOD_S))
+        rate = round(rate / GYRO.resolution) * GYRO.resolution
+        run.gyro.append(float(np.clip(rate, -GYRO.range_rad_s, GYRO.range_rad_s)))
+        if k % fix_every != 0 or k + latency >= n:
+            rng.normal(size=3)  # keep the random stream independent of the schedule
+            continue
+        noise = rng.normal(0.0, 1.0, 3) * (pose.sigma_xy_m, pose.sigma_xy_m, pose.sigma_theta_rad)
+        x, y, theta = truth[k] + noise
+        dropped = rng.random() < pose.dropout_prob
+        if blackout_s is not None and blackout_s[0] <= t < blackout_s[1]:
+            dropped = True
+        outlier = rng.random() < pose.outlier_prob
+        if outlier_at_s is not None and abs(t - outlier_at_s) < 0.5 * fix_every * PERIOD_S:
+            outlier = True
+        if dropped:
+            continue
+        if outlier:
+            direction = rng.uniform(0.0, math.tau)
+            x += pose.outlier_m * math.cos(direction)
+            y += pose.outlier_m * math.sin(direction)
+            run.outlier_sample_seqs.append(k)
+        run.arrivals[k + latency].append(PoseFix(x, y, wrap_angle(theta), 1, k))
+    return run
+
+
+def run_filter(
+    run: SimRun, ekf: PoseEKF | None = None, *, fixes_as_current: bool = False
+) -> list[Estimate]:
+    """Feed a simulated run to a filter (default: the derived one), return every estimate."""
+    ekf = ekf if ekf is not None else make_ekf()
+    estimates = []
+    for k, (wheels, rate, arrivals) in enumerate(zip(run.wheels, run.gyro, run.arrivals)):
+        if fixes_as_current:
+            arrivals = [PoseFix(f.x, f.y, f.theta, f.quality, k) for f in arrivals]
+        estimates.append(ekf.step(k, wheels, rate, arrivals))
+    return estimates
+
+
+def make_ekf(**kwargs: float) -> PoseEKF:
+    return PoseEKF(ROBOT, ENCODER, GYRO, POSE, PERIOD_S, **kwargs)  # type: ignore[arg-type]
+
+
+def errors(run: SimRun, estimates: list[Estimate]) -> np.ndarray:
+    """Return (n, 3) estimate minus truth: x, y [m], theta [rad] (nan where not valid)."""
+    est = np.array([(e.x, e.y, e.theta) if e.valid else (np.nan,) * 3 for e in estimates])
+    return est - run.truth
+
+
+def rms_after(err: np.ndarray, start: int) -> tuple[float, float]:
+    """Return RMS position error [m] and RMS heading error [rad] from cycle ``start`` on."""
+    tail = err[start:]
+    return (
+        float(np.sqrt(np.mean(tail[:, 0] ** 2 + tail[:, 1] ** 2))),
+        float(np.sqrt(np.mean(tail[:, 2] ** 2))),
+    )
+
+
+def nees(err: np.ndarray, estimates: list[Estimate], indices: range) -> np.ndarray:
+    """Return the NEES eᵀ P⁻¹ e of (x, y, theta) at the given cycles."""
+    return np.array(
+        [
+            err[k] @ np.linalg.solve(np.reshape(estimates[k].P, (3, 3)), err[k])
+            for k in indices
+        ]
+    )
+
+
+# -- behaviour ---------------------------------------------------------------------------
+
+
+def test_default_sensor_run_meets_accuracy_budget() -> None:
+    run = simulate(seed=1, duration_s=30.0)
+    err = errors(run, run_filter(run))
+    position_rms, heading_rms = rms_after(err, start=1000)
+    assert position_rms <= 3.0e-3
+    assert heading_rms <= math.radians(0.3)
+
+
+def test_outlier_fix_is_gated_out_and_counted() -> None:
+    run = simulate(seed=2, duration_s=4.0, pose=PoseSensorSpec(dropout_prob=0.0,
+                                                                outlier_prob=0.0),
+                   outlier_at_s=2.0)
+    ekf = make_ekf()
+    estimates = run_filter(run, ekf)
+    [outlier_seq] = run.outlier_sample_seqs
+    arrival = outlier_seq + int(round(POSE.latency_s / PERIOD_S))
+    [innovation] = [i for i in estimates[arrival].innovations if i.sensor == "pose"]
+    assert not innovation.accepted
+    assert innovation.nis > ekf.gate["pose"] == pytest.approx(chi2.ppf(0.999, 3))
+    assert math.hypot(*innovation.innovation[:2]) > 0.4
+    assert ekf.rejected["pose"] == 1
+    err = errors(run, estimates)
+    assert np.max(np.hypot(err[arrival:, 0], err[arrival:, 1])) < 0.01
+
+
+def test_recovers_after_ten_seconds_without_fixes() -> None:
+    blackout = (2.0, 12.0)
+    run = simulate(seed=3, duration_s=15.0, pose=PoseSensorSpec(dropout_prob=0.0,
+                                                                 outlier_prob=0.0),
+                   blackout_s=blackout)
+    ekf = make_ekf()
+    estimates = run_filter(run, ekf)
+    err = errors(run, estimates)
+    latency = int(round(POSE.latency_s / PERIOD_S))
+    last_before = int(blackout[0] / PERIOD_S) + latency
+    first_after = int(blackout[1] / PERIOD_S) + latency
+    # the covariance grows honestly: the error at the end of the blackout is within 3 sigma
+    P_before = np.reshape(estimates[last_before].P, (3, 3))
+    P_end = np.reshape(estimates[first_after - 1].P, (3, 3))
+    assert np.trace(P_end[:2, :2]) > 10.0 * np.trace(P_before[:2, :2])
+    e = err[first_after - 1]
+    assert e @ np.linalg.solve(P_end, e) < chi2.ppf(0.997, 3)
+    # the first fixes back are accepted, and 2 s later the error is under 3 cm
+    assert ekf.rejected["pose"] == 0 and ekf.resets == 0
+    recovered = first_after + int(2.0 / PERIOD_S)
+    assert np.max(np.hypot(err[recovered:, 0], err[recovered:, 1])) < 0.03
+
+
+def test_heading_stays_continuous_through_plus_minus_pi() -> None:
+    run = simulate(seed=4, duration_s=14.0, profile=circle_profile,
+                   pose=PoseSensorSpec(dropout_prob=0.0, outlier_prob=0.0))
+    ekf = make_ekf()
+    estimates = run_filter(run, ekf)
+    valid = [e for e in estimates if e.valid]
+    theta = np.array([e.theta for e in valid])
+    assert theta[-1] - theta[0] > 2.0 * math.tau  # two full turns, unwrapped
+    assert np.max(np.abs(np.diff(theta))) < 0.01  # no 2 pi jumps
+    heading_residuals = [i.innovation[2] for e in valid for i in e.innovations
+                         if i.sensor == "pose"]
+    assert max(abs(r) for r in heading_residuals) < 0.05
+    assert ekf.rejected["pose"] == 0
+    err = errors(run, estimates)
+    assert np.nanmax(np.abs(err[1000:, 2])) < math.radians(1.0)
+
+
+def test_delayed_fixes_applied_at_sample_time_beat_fixes_taken_as_current() -> None:
+    run = simulate(seed=5, duration_s=8.0, pose=PoseSensorSpec(dropout_prob=0.0,
+                                                                outlier_prob=0.0))
+    delayed = rms_after(errors(run, run_filter(run)), start=1000)
+    as_current = rms_after(errors(run, run_filter(run, fixes_as_current=True)), start=1000)
+    assert delayed[0] < 0.5 * as_current[0]
+    assert delayed[1] < as_current[1]
+
+
+def test_nees_flags_a_filter_with_process_noise_100_times_too_small() -> None:
+    runs, duration_s = 12, 4.0
+    indices = range(1000, int(duration_s / PERIOD_S), 100)
+    spec = PoseSensorSpec(dropout_prob=0.0, outlier_prob=0.0)
+    tuned, mistuned = [], []
+    for seed in range(runs):
+        run = simulate(seed=100 + seed, duration_s=duration_s, pose=spec)
+        for q_scale, out in ((1.0, tuned), (0.01, mistuned)):
+            estimates = run_filter(run, make_ekf(q_scale=q_scale))
+            out.append(nees(errors(run, estimates), estimates, indices))
+    low, high = chi2.ppf([0.025, 0.975], 3 * runs * len(indices)) / (runs * len(indices))
+    assert low <= np.mean(tuned) <= high
+    assert np.mean(mistuned) > high
+
+
+# -- inputs and bookkeeping --------------------------------------------------------------
+
+
+def test_estimate_is_invalid_until_the_first_fix_initialises_it() -> None:
+    ekf = make_ekf()
+    assert not ekf.step(0, (0.0, 0.0), 0.0).valid
+    assert not ekf.step(1, (0.0, 0.0), 0.0).valid
+    estimate = ekf.step(2, (0.0, 0.0), 0.0, [PoseFix(1.0, 2.0, 3.0, 1, 1)])
+    assert estimate.valid
+    assert (estimate.x, estimate.y, estimate.theta) == pytest.approx((1.0, 2.0, 3.0))
+    assert estimate.P[0] == pytest.approx(POSE.sigma_xy_m**2, rel=0.1)
+
+
+def test_missing_wheel_frame_is_predict_only_and_loses_no_odometry() -> None:
+    run = simulate(seed=6, duration_s=3.0, pose=PoseSensorSpec(dropout_prob=0.0,
+                                                                outlier_prob=0.0))
+    reference = run_filter(run)
+    gappy = SimRun(run.truth, list(run.wheels), list(run.gyro), run.arrivals)
+    for k in range(1500, 1600, 7):
+        gappy.wheels[k] = None
+    gappy.gyro[1700] = None
+    estimates = run_filter(gappy)
+    assert estimates[1507].predict_only and estimates[1700].predict_only
+    assert estimates[1508].predict_only  # two-cycle interval: gyro sample not usable
+    assert not estimates[1509].predict_only
+    assert not any(i.sensor == "gyro" for i in estimates[1507].innovations)
+    for k in (1650, 2999):
+        assert (estimates[k].x, estimates[k].y) == pytest.approx(
+            (reference[k].x, reference[k].y), abs=2e-4)
+
+
+def test_skipped_cycles_use_the_elapsed_time() -> None:
+    ekf = make_ekf()
+    ekf.step(0, (0.0, 0.0), 0.0, [PoseFix(0.0, 0.0, 0.0, 1, 0)])
+    angle = 0.5 / ROBOT.r * 3 * PERIOD_S  # both wheels, 0.5 m/s for three cycles
+    estimate = ekf.step(3, (angle, angle), 0.0)
+    assert estimate.v == pytest.approx(0.5)
+    assert estimate.x == pytest.approx(0.5 * 3 * PERIOD_S)
+
+
+def test_saturated_gyro_is_not_used_and_counted() -> None:
+    ekf = make_ekf()
+    ekf.step(0, (0.0, 0.0), 0.0, [PoseFix(0.0, 0.0, 0.0, 1, 0)])
+    estimate = ekf.step(1, (0.0, 0.0), GYRO.range_rad_s)
+    assert estimate.predict_only
+    assert ekf.rejected["gyro_saturated"] == 1
+    assert not estimate.innovations
+
+
+def test_fixes_outside_the_history_are_rejected_and_counted() -> None:
+    ekf = make_ekf(history=10)
+    for k in range(20):
+        ekf.step(k, (0.0, 0.0), 0.0)
+    estimate = ekf.step(20, (0.0, 0.0), 0.0, [PoseFix(0.0, 0.0, 0.0, 1, 5),
+                                               PoseFix(0.0, 0.0, 0.0, 1, 25),
+                                               PoseFix(0.0, 0.0, 0.0, 0, 18)])
+    assert not estimate.valid
+    assert ekf.rejected == {"pose_stale": 1, "pose_future": 1, "pose_quality": 1}
+
+
+def test_persistent_disagreement_resets_the_pose() -> None:
+    ekf = make_ekf()
+    for k in range(400):
+        fixes = [PoseFix(0.0, 0.0, 0.0, 1, k)] if k == 0 else []
+        if k and k % 50 == 0:
+            fixes = [PoseFix(1.0, 0.0, 0.0, 1, k)]  # the robot was carried 1 m
+        estimate = ekf.step(k, (0.0, 0.0), 0.0, fixes)
+    assert ekf.rejected["pose"] == 6
+    assert ekf.resets == 1
+    assert estimate.x == pytest.approx(1.0, abs=0.02)
+
+
+def test_wrap_angle_maps_to_half_open_interval() -> None:
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(3.0 * math.pi / 2.0) == pytest.approx(-math.pi / 2.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"gate_probability": 1.0}, "gate_probability"),
+        ({"history": 0}, "history"),
+        ({"q_scale": 0.0}, "q_scale"),
+    ],
+)
+def test_bad_arguments_raise_value_error(kwargs: dict[str, float], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make_ekf(**kwargs)
+
+
+def test_non_increasing_seq_raises() -> None:
+    ekf = make_ekf()
+    ekf.step(5, None, None)
+    with pytest.raises(ValueError, match='Expected "seq" greater than the last seq 5'):
+        ekf.step(5, None, None)
