@@ -1,0 +1,53 @@
+"""The timing floor: a bare Python loop with the controller's sleep-then-spin policy.
+
+Run alone (``python -m benchmarks.bare_loop --rate 1000 --duration 10``) it prints the
+lateness percentiles [µs] of waking on absolute deadlines with :class:`DeadlineClock` and
+doing nothing else, as JSON: the best the rig's loop can do on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from controller.timing import DeadlineClock
+
+
+def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float]:
+    """Return lateness p50/p99/p99.9/max [µs] and the miss share of a bare deadline loop."""
+    clock = DeadlineClock(1.0 / rate_hz)
+    n = int(duration_s * rate_hz)
+    lateness = np.empty(n)
+    clock.start(time.perf_counter() + 0.01)
+    k = 0
+    i = 0
+    misses = 0
+    while i < n:
+        deadline = clock.deadline(k)
+        wake = clock.wait_until(deadline)
+        lateness[i] = (wake - deadline) * 1e6
+        i += 1
+        nxt = clock.next_slot(k, time.perf_counter())
+        misses += nxt - k - 1
+        k = nxt
+    return {"lateness_p50_us": float(np.percentile(lateness, 50)),
+            "lateness_p99_us": float(np.percentile(lateness, 99)),
+            "lateness_p999_us": float(np.percentile(lateness, 99.9)),
+            "lateness_max_us": float(lateness.max()),
+            "miss_share": misses / max(1, k)}
+
+
+def main() -> None:
+    """Print the floor as JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--duration", type=float, default=10.0)
+    args = parser.parse_args()
+    print(json.dumps(measure_floor(args.rate, args.duration)))
+
+
+if __name__ == "__main__":
+    main()

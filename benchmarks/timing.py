@@ -1,0 +1,108 @@
+"""Timing benchmark of the rig in real time (issue "Foundation", item 8).
+
+For each control rate (default 500, 1000, 2000 Hz) it measures, in this one invocation:
+the floor of a bare Python loop with the same sleep/spin policy (its own process, same
+duration), then a real-time ``wmr-hil run`` over host-local udp_multicast; and reports
+wake-up lateness p50/p99/p99.9/max, deadline-miss share, SYNC-to-torque latency p50/p99,
+CPU use and peak resident memory of each process, launch-to-first-SYNC, and the estimated
+bus load at 500 kbit/s and 1 Mbit/s. The markdown table goes to stdout and to
+``docs/benchmarks/timing.md``.
+
+    python -m benchmarks.timing --duration 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from logs.summary import summarize_run
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "timing.md"
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, object]:
+    """Measure the floor and one real-time run at ``rate`` Hz; return the figures."""
+    floor = json.loads(subprocess.run(
+        [sys.executable, "-m", "benchmarks.bare_loop", "--rate", str(rate), "--duration",
+         str(duration)], capture_output=True, text=True, check=True).stdout)
+    out = Path(tempfile.mkdtemp(prefix=f"wmr-bench-{int(rate)}-"))
+    cmd = [sys.executable, "-m", "wmr_hil", "run", "--rate", str(rate), "--duration",
+           str(duration), "--bus-kwargs", f"port={_free_port()}", "--out", str(out), *extra]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise SystemExit(f"run at {rate} Hz failed: {result.stderr.strip()}")
+    summary = summarize_run(out)
+    run = json.loads((out / "run.json").read_text())
+    timing = summary["timing"]
+    cycles = max(1, timing["cycles"] + timing["skipped_slots"])
+    return {
+        "rate": rate, "floor": floor, "timing": timing, "tracking": summary["tracking"],
+        "miss_share": timing["skipped_slots"] / cycles,
+        "controller": run["controller_stats"]["process"],
+        "plant": run["plant_stats"]["process"],
+        "duration": duration,
+        "first_sync_s": run["controller_stats"]["launch_to_first_sync_s"],
+        "folder": str(out),
+    }
+
+
+def format_table(rows: list[dict[str, object]]) -> str:
+    """Return the markdown table of the benchmark rows."""
+    head = ("| rate | floor lateness p50 / p99 / p99.9 / max [µs] | rig lateness p50 / p99 / "
+            "p99.9 / max [µs] | p99 ÷ floor | misses | SYNC→torque p50 / p99 [µs] | CPU "
+            "controller / plant | RSS controller / plant [MiB] | launch→1st SYNC [s] | bus "
+            "load 500k / 1M |")
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    for r in rows:
+        f, t = r["floor"], r["timing"]  # type: ignore[index]
+        c, p = r["controller"], r["plant"]  # type: ignore[index]
+        dur = float(r["duration"])  # type: ignore[arg-type]
+        ratio = t["lateness_p99_us"] / max(f["lateness_p99_us"], 1e-9)
+        lines.append(
+            f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / {f['lateness_p99_us']:.0f} / "
+            f"{f['lateness_p999_us']:.0f} / {f['lateness_max_us']:.0f} | "
+            f"{t['lateness_p50_us']:.0f} / {t['lateness_p99_us']:.0f} / "
+            f"{t['lateness_p999_us']:.0f} / {t['lateness_max_us']:.0f} | {ratio:.2f} | "
+            f"{100 * float(r['miss_share']):.3f} % | {t['latency_p50_us']:.0f} / "
+            f"{t['latency_p99_us']:.0f} | "
+            f"{100 * (c['cpu_user_s'] + c['cpu_system_s']) / dur:.0f} % / "
+            f"{100 * (p['cpu_user_s'] + p['cpu_system_s']) / dur:.0f} % | "
+            f"{c['peak_rss_mib']:.0f} / {p['peak_rss_mib']:.0f} | {r['first_sync_s']:.2f} | "
+            f"{100 * t['bus_load_500k']:.0f} % / {100 * t['bus_load_1mbit']:.0f} % |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    """Run the benchmark and write the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds per run (60)")
+    parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0, 2000.0])
+    parser.add_argument("--write", action="store_true", help=f"also write {DOCS}")
+    args, extra = parser.parse_known_args()
+    rows = [bench_rate(rate, args.duration, extra) for rate in args.rates]
+    table = format_table(rows)
+    text = (f"Real-time timing, {args.duration:.0f} s per rate, host-local udp_multicast, "
+            f"{platform.machine()} {platform.python_implementation()} "
+            f"{platform.python_version()}, `python -m benchmarks.timing --duration "
+            f"{args.duration:.0f}`.\n\n{table}\n")
+    print(text)
+    if args.write:
+        DOCS.parent.mkdir(parents=True, exist_ok=True)
+        DOCS.write_text(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,138 @@
+"""``wmr-controller`` / ``python -m controller``: the controller alone, on the bus."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from controller.estimator import PoseEKF
+from controller.laws import CONTROLLER_NAMES, make_controller
+from controller.node import ACCEPTED_FRAMES, ControllerNode
+from controller.timing import apply_realtime
+from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
+from drivers import protocol
+from drivers.bus import open_bus
+from drivers.cli import (add_run_arguments, prepare_run_folder, process_usage,
+                         resolve_run_options, run_main, update_run_json)
+from drivers.errors import WmrError
+from drivers.robot import load_robot
+from logs.writer import LogWriter
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the ``wmr-controller`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="wmr-controller",
+        description="Track a trajectory with the hierarchical controller over CAN.")
+    add_run_arguments(parser)
+    group = parser.add_argument_group("controller arguments")
+    group.add_argument("--trajectory", metavar="NAME|FILE",
+                       help=f"one of {', '.join(TRAJECTORY_NAMES)}, or a CSV/TOML file "
+                            "(default: circle)")
+    group.add_argument("--controller", metavar="NAME",
+                       help=f"one of {', '.join(CONTROLLER_NAMES)} (default: hierarchical)")
+    group.add_argument("--progress", choices=("auto", "jsonl", "none"), default="auto",
+                       help="live progress: a status line on a terminal (auto), JSON lines "
+                            "on stdout (jsonl, for wmr-hil run), or none")
+    return parser
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _progress_printer(mode: str) -> Any:
+    if mode == "jsonl":
+        def emit(t: float, total: float, err: float, misses: int) -> None:
+            print(json.dumps({"t": round(t, 3), "total": total,
+                              "err_m": None if math.isnan(err) else round(err, 5),
+                              "misses": misses}), flush=True)
+        return emit
+    if mode == "auto" and sys.stderr.isatty():
+        def show(t: float, total: float, err: float, misses: int) -> None:
+            print(f"\r{t:6.1f}/{total:.0f} s  est. error {err * 1000:7.1f} mm  "
+                  f"misses {misses}", end="", file=sys.stderr, flush=True)
+        return show
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the controller for the configured duration; return the exit status."""
+    options = resolve_run_options(args)
+    description = load_robot(options.robot)
+    trajectory = make_trajectory(args.trajectory or options.trajectory, description.robot,
+                                 duration_s=options.duration_s,
+                                 options=options.tables.get("trajectory"))
+    check_feasible(trajectory, description.robot, description.drives, options.duration_s)
+    name = args.controller or options.controller
+    law = make_controller(name, description.robot, description.drives, options.period_s,
+                          options.tables.get("controller"))
+    estimator = PoseEKF(description.robot, description.encoder, description.gyro,
+                        description.pose_sensor, options.period_s,
+                        **dict(options.tables.get("estimator", {})))
+    rt_text = apply_realtime(options.rt)
+    folder = prepare_run_folder(options.out)
+    accept = [protocol.FRAME_BY_NAME[n].frame_id for n in ACCEPTED_FRAMES]
+    bus, choice = open_bus(args, role="controller", accept_ids=accept,
+                           announce=lambda text: print(text, file=sys.stderr))
+    print(f"controller: {rt_text}", file=sys.stderr)
+    signal.signal(signal.SIGTERM, _terminate)
+    update_run_json(folder, {
+        "nominal": {k: getattr(description.robot, k)
+                    for k in ("m_c", "m_w", "m_prime", "r", "b", "d", "w", "l")},
+        "controller": {"law": law.name, "trajectory": trajectory.name,
+                       "rate_hz": options.rate_hz, "duration_s": options.duration_s,
+                       "lockstep": options.lockstep, "seed": options.seed, "rt": rt_text,
+                       "bus": choice.to_dict(), "description": description.to_dict()},
+    })
+    metadata = {"controller": {"law": law.name, "trajectory": trajectory.name,
+                               "rate_hz": str(options.rate_hz),
+                               "lockstep": str(options.lockstep)}}
+    status = 0
+    with LogWriter(folder / "controller.mcap", metadata=metadata) as log:
+        node = ControllerNode(bus, log, description, trajectory, law, estimator,
+                              period_s=options.period_s, cycles=options.cycles,
+                              lockstep=options.lockstep,
+                              progress=_progress_printer(args.progress))
+        if options.log_frames:
+            from logs.frames import FrameLogger
+            bus.hook = FrameLogger(log, node.log_time_ns)
+        try:
+            node.handshake()
+            node.run()
+        except KeyboardInterrupt:
+            node.safe_stop("interrupted")
+            status = 130
+        except WmrError:
+            node.safe_stop("fault")
+            raise
+        finally:
+            launch = float(os.environ.get("WMR_LAUNCH_TIME", "nan"))
+            first = node.stats.first_sync_wall
+            update_run_json(folder, {"controller_stats": {
+                **node.stats.to_dict(),
+                "launch_to_first_sync_s": (first - launch) if first else None,
+                "estimator_rejected": dict(estimator.rejected),
+                "frames_sent": bus.sent, "frames_received": bus.received,
+                "echoes_dropped": bus.echoes, "ended_wall": time.time(),
+                "process": process_usage()}})
+            bus.shutdown()
+            if args.progress == "auto" and sys.stderr.isatty():
+                print(file=sys.stderr)
+    return status
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``wmr-controller``."""
+    return run_main("wmr-controller", build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

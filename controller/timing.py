@@ -1,0 +1,98 @@
+"""The fixed-rate cycle: absolute deadlines, sleep-then-spin waits, overrun policy, --rt.
+
+Deadlines are absolute, ``t0 + k * period`` on ``time.perf_counter`` (CLOCK_MONOTONIC), so
+lateness never accumulates into drift. Each wait sleeps until ``spin_s`` before the deadline
+and spins for the rest: ``time.sleep`` alone wakes 50–100 µs late on a stock kernel.
+
+Overrun policy (as ros2_control's controller manager): a cycle that ends after the next
+deadline does not make the loop run late; the missed slots are skipped and counted, and the
+next cycle starts at the first deadline still ahead. ``seq`` therefore skips too, and
+``t = seq * period`` stays the true time of every cycle.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import time
+from dataclasses import dataclass
+
+from drivers.errors import ConfigError
+
+#: default spin window before each deadline [s]
+DEFAULT_SPIN_S = 200e-6
+
+
+@dataclass
+class DeadlineClock:
+    """Absolute-deadline clock of period ``period_s`` seconds, starting at ``t0`` (perf_counter).
+
+    :param period_s: control period [s]
+    :param spin_s: busy-wait window before each deadline [s]
+    """
+
+    period_s: float
+    spin_s: float = DEFAULT_SPIN_S
+    t0: float = 0.0
+
+    def start(self, t0: float | None = None) -> None:
+        """Set slot 0's deadline to ``t0`` (default: now)."""
+        self.t0 = time.perf_counter() if t0 is None else t0
+
+    def deadline(self, k: int) -> float:
+        """Return the deadline of slot ``k`` [perf_counter seconds]."""
+        return self.t0 + k * self.period_s
+
+    def wait_until(self, deadline: float) -> float:
+        """Sleep, then spin, until ``deadline``; return the wake-up time."""
+        remaining = deadline - time.perf_counter() - self.spin_s
+        if remaining > 0.0:
+            time.sleep(remaining)
+        now = time.perf_counter()
+        while now < deadline:
+            now = time.perf_counter()
+        return now
+
+    def next_slot(self, k: int, now: float) -> int:
+        """Return the slot to run after slot ``k`` finished at ``now``: ``k + 1`` unless missed.
+
+        Slots whose deadline has already passed at ``now`` are skipped.
+        """
+        nxt = k + 1
+        if now > self.deadline(nxt):
+            nxt = int(math.floor((now - self.t0) / self.period_s)) + 1
+        return nxt
+
+
+def apply_realtime(requested: bool, cpu: int | None = None, priority: int = 50) -> str:
+    """Ask for SCHED_FIFO, CPU affinity and GC control; return what was granted, in words.
+
+    Without ``requested`` only the garbage collector's existing objects are frozen (cheap
+    and always safe). With it, the process asks for SCHED_FIFO at ``priority``, pins itself
+    to ``cpu`` (default: the last CPU) and disables automatic GC (the loop collects the
+    young generation in its idle time instead).
+
+    :raises ConfigError: when ``requested`` and the scheduler refuses (no permission)
+    """
+    gc.freeze()
+    if not requested:
+        return "rt: not requested (SCHED_OTHER, automatic GC)"
+    granted: list[str] = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        granted.append(f"SCHED_FIFO priority {priority}")
+    except PermissionError:
+        raise ConfigError(
+            "--rt: SCHED_FIFO refused (no permission); run as root, grant CAP_SYS_NICE, "
+            "or set an rtprio limit in /etc/security/limits.conf"
+        ) from None
+    cpus = sorted(os.sched_getaffinity(0))
+    target = cpus[-1] if cpu is None else cpu
+    if target not in cpus:
+        raise ConfigError(f"--rt: CPU {target} is not available (have {cpus})")
+    os.sched_setaffinity(0, {target})
+    granted.append(f"pinned to CPU {target} of {len(cpus)}")
+    gc.disable()
+    granted.append("automatic GC off (young generation collected in idle time)")
+    return "rt: " + "; ".join(granted)

@@ -1,0 +1,195 @@
+"""Command-line pieces shared by ``wmr-plant``, ``wmr-controller`` and ``wmr-hil run``.
+
+The bus flags come from :func:`drivers.bus.add_bus_arguments`; this module adds the run
+flags of DESIGN.md (``--config``, ``--duration``, ``--rate``, ``--lockstep``, ``--seed``,
+``--out`` …), merges them with the ``[run]`` table of a config file (flags win), and maps
+exceptions to one-line messages and exit statuses in one place (:func:`run_main`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import errno
+import fcntl
+import json
+import os
+import resource
+import sys
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.bus import add_bus_arguments
+from drivers.errors import ConfigError, WmrError, exit_status
+from drivers.robot import read_toml
+
+#: Tables a config file may hold, and who reads them
+CONFIG_TABLES = ("run", "scenario", "controller", "trajectory", "estimator", "faults")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options common to both processes, resolved from flags and the config file."""
+
+    rate_hz: float = 1000.0
+    duration_s: float = 60.0
+    lockstep: bool = False
+    seed: int = 1
+    robot: str | None = None
+    trajectory: str = "circle"
+    scenario: str = "default"
+    controller: str = "hierarchical"
+    out: str | None = None
+    log_frames: bool = False
+    rt: bool = False
+    #: the other tables of the config file, by name
+    tables: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    @property
+    def period_s(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def cycles(self) -> int:
+        """Number of control cycles in the run."""
+        return int(round(self.duration_s * self.rate_hz))
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the bus flags and the run flags shared by every process."""
+    add_bus_arguments(parser)
+    group = parser.add_argument_group("run arguments")
+    group.add_argument("--config", metavar="FILE.toml",
+                       help="run configuration (tables: " + ", ".join(CONFIG_TABLES) + ")")
+    group.add_argument("--robot", metavar="FILE.toml",
+                       help="robot description (default: drivers/robot.toml)")
+    group.add_argument("--duration", type=float, metavar="S", help="run length [s] (60)")
+    group.add_argument("--rate", type=float, metavar="HZ", help="control rate [Hz] (1000)")
+    group.add_argument("--lockstep", action="store_true", default=None,
+                       help="deterministic lock-step clock: each SYNC advances one period")
+    group.add_argument("--seed", type=int, metavar="N", help="random seed (1)")
+    group.add_argument("--out", metavar="DIR", help="run folder (default: runs/<UTC time>)")
+    group.add_argument("--log-frames", action="store_true", default=None,
+                       help="record every CAN frame sent and received in the MCAP log")
+    group.add_argument("--rt", action="store_true", default=None,
+                       help="ask for SCHED_FIFO, CPU affinity and GC control")
+
+
+def resolve_run_options(args: argparse.Namespace) -> RunOptions:
+    """Merge the flags in ``args`` over the config file's ``[run]`` table over defaults.
+
+    :raises ConfigError: on an unknown table or key, or a value out of range
+    """
+    tables: dict[str, Any] = {}
+    if getattr(args, "config", None):
+        tables = read_toml(args.config)
+        for name in tables:
+            if name not in CONFIG_TABLES:
+                raise ConfigError(f'{args.config}: unknown table "[{name}]" '
+                                  f"(known: {', '.join(CONFIG_TABLES)})")
+    values: dict[str, Any] = {}
+    run_table = tables.get("run", {})
+    if not isinstance(run_table, Mapping):
+        raise ConfigError(f"{args.config}: [run] must be a table")
+    known = {f for f in RunOptions.__dataclass_fields__ if f != "tables"}
+    aliases = {"rate_hz": "rate", "duration_s": "duration"}
+    for key, value in run_table.items():
+        if key not in known:
+            raise ConfigError(f'{args.config}: unknown key "run.{key}" '
+                              f"(known: {', '.join(sorted(known))})")
+        values[key] = value
+    for key in known:
+        flag = aliases.get(key, key)
+        value = getattr(args, flag, None)
+        if value is not None:
+            values[key] = value
+    options = RunOptions(**values, tables={k: v for k, v in tables.items() if k != "run"})
+    _check_options(options)
+    return options
+
+
+def _check_options(options: RunOptions) -> None:
+    if not isinstance(options.rate_hz, (int, float)) or not 1.0 <= options.rate_hz <= 10000.0:
+        raise ConfigError(f"expected --rate between 1 and 10000 Hz, but got {options.rate_hz}")
+    if not isinstance(options.duration_s, (int, float)) or not 0.0 < options.duration_s <= 86400:
+        raise ConfigError(f"expected --duration between 0 and 86400 s, but got "
+                          f"{options.duration_s}")
+    if not isinstance(options.seed, int) or options.seed < 0:
+        raise ConfigError(f"expected --seed to be a non-negative integer, but got "
+                          f"{options.seed!r}")
+
+
+def default_run_folder() -> Path:
+    """Return ``runs/<UTC timestamp>`` (not created)."""
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+    return Path("runs") / stamp
+
+
+def prepare_run_folder(out: str | None) -> Path:
+    """Create (if needed) and return the run folder.
+
+    :raises ConfigError: when it cannot be created or is not a directory
+    """
+    folder = Path(out) if out else default_run_folder()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ConfigError(f"cannot create run folder {folder}: {error.strerror}") from None
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"run folder {folder} is not writable")
+    return folder
+
+
+def update_run_json(folder: Path, section: Mapping[str, Any]) -> None:
+    """Merge ``section`` into ``folder/run.json`` atomically (both processes write to it)."""
+    path = folder / "run.json"
+    fd = os.open(folder, os.O_RDONLY)  # lock the folder itself: no lock file left behind
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        data: dict[str, Any] = {}
+        if path.exists():
+            try:
+                data = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                data = {}
+        data.update(section)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+    finally:
+        os.close(fd)
+
+
+def process_usage() -> dict[str, float]:
+    """CPU time [s] and peak resident memory [MiB] of this process so far."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return {"cpu_user_s": usage.ru_utime, "cpu_system_s": usage.ru_stime,
+            "peak_rss_mib": usage.ru_maxrss / 1024.0}
+
+
+def run_main(prog: str, parser: argparse.ArgumentParser,
+             run: Callable[[argparse.Namespace], int],
+             argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv``, call ``run`` and map exceptions to a one-line error and exit status.
+
+    Usage and configuration errors exit with 2 (as argparse and python-can do), watchdog
+    faults with 3, driver faults with 4 (:data:`drivers.errors.EXIT_STATUS`). ``WMR_DEBUG=1``
+    prints the traceback too.
+    """
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except WmrError as error:
+        if os.environ.get("WMR_DEBUG"):
+            traceback.print_exc()
+        print(f"{prog}: error: {error}", file=sys.stderr)
+        return exit_status(error)
+    except BrokenPipeError:
+        return errno.EPIPE

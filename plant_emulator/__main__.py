@@ -1,0 +1,100 @@
+"""``wmr-plant`` / ``python -m plant_emulator``: the plant emulator alone, on the bus."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from drivers import protocol
+from drivers.bus import open_bus
+from drivers.cli import (add_run_arguments, prepare_run_folder, process_usage,
+                         resolve_run_options, run_main, update_run_json)
+from drivers.robot import load_robot
+from logs.writer import LogWriter
+from plant_emulator.node import ACCEPTED_FRAMES, PlantNode, initial_pose_from_text, plant_log_path
+from plant_emulator.plant import Plant
+from plant_emulator.scenarios import (DEFAULT_INITIAL_OFFSET, SCENARIO_NAMES, initial_state,
+                                      load_scenario)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the ``wmr-plant`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="wmr-plant",
+        description="Emulate the robot (truth dynamics, drives, sensors) as CAN nodes.")
+    add_run_arguments(parser)
+    group = parser.add_argument_group("plant arguments")
+    group.add_argument("--scenario", help=f"one of {', '.join(SCENARIO_NAMES)} (default)")
+    group.add_argument("--initial-pose", metavar="X,Y,THETA_DEG",
+                       help="initial axle-midpoint pose in world [m, m, deg] (default: 0.3 m "
+                            "right of and 15 deg off the origin, heading +x)")
+    group.add_argument("--start-pose", metavar="X,Y,THETA_DEG", default="0,0,0",
+                       help="reference start pose the default offset applies to")
+    group.add_argument("--stop-after", type=float, metavar="S",
+                       help="exit after S seconds of plant time (default: run until stopped)")
+    return parser
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the plant emulator until interrupted; return the exit status."""
+    options = resolve_run_options(args)
+    robot = load_robot(options.robot)
+    scenario = load_scenario(options.scenario, robot, options.tables.get("scenario"))
+    if args.initial_pose:
+        x, y, theta = initial_pose_from_text(args.initial_pose)
+        state = initial_state((x, y, theta), (0.0, 0.0, 0.0), scenario.truth.robot)
+    else:
+        start = initial_pose_from_text(args.start_pose)
+        state = initial_state(start, DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
+    folder = prepare_run_folder(options.out)
+    plant = Plant(scenario, state, options.period_s, options.seed)
+    accept = [protocol.FRAME_BY_NAME[name].frame_id for name in ACCEPTED_FRAMES]
+    bus, choice = open_bus(args, role="plant", accept_ids=accept,
+                           announce=lambda text: print(text, file=sys.stderr))
+    signal.signal(signal.SIGTERM, _terminate)
+    update_run_json(folder, {
+        "robot": plant.true_parameters(),
+        "plant": {"scenario": scenario.name, "seed": options.seed, "rate_hz": options.rate_hz,
+                  "lockstep": options.lockstep, "substeps": scenario.substeps,
+                  "initial_state": state, "bus": choice.to_dict(),
+                  "truth": scenario.truth.to_dict()},
+    })
+    metadata = {"plant": {"scenario": scenario.name, "seed": str(options.seed),
+                          "rate_hz": str(options.rate_hz), "lockstep": str(options.lockstep)}}
+    with LogWriter(plant_log_path(folder), metadata=metadata) as log:
+        node = PlantNode(plant, bus, log, period_s=options.period_s,
+                         lockstep=options.lockstep)
+        if options.log_frames:
+            from logs.frames import FrameLogger
+            bus.hook = FrameLogger(log, node.log_time_ns)
+        try:
+            node.serve(args.stop_after)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            bus.shutdown()
+            update_run_json(folder, {"plant_stats": {
+                "frames_accepted": node.decoder.accepted,
+                "rejected_frames": dict(node.decoder.rejected), "frames_sent": bus.sent,
+                "plant_time_s": plant.t, "process": process_usage()}})
+            log.event(node.log_time_ns(), "INFO", "plant_stopped",
+                      f"plant emulator stopped at plant time {plant.t:.3f} s, "
+                      f"{node.decoder.accepted} frames accepted, rejected: "
+                      f"{dict(node.decoder.rejected) or 'none'}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``wmr-plant``."""
+    return run_main("wmr-plant", build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""The plant emulator's CAN node: serves the emulated drives and sensors on the bus.
+
+Lock-step: each SYNC k advances the truth by exactly one control period, with the torques
+received before it (those of cycle k-1), then samples the sensors and answers.
+Real time: the truth runs on this process's own wall clock in fixed substeps of
+``period / substeps``, integrated up to "now" whenever a frame arrives (and at least every
+10 ms for the drives' watchdogs); SYNC samples the state of the last whole substep, and
+commands are held from the substep in which they arrive. Plant time starts at the first SYNC.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import can
+
+from drivers import protocol
+from drivers.bus import NodeBus
+from drivers.protocol import NodeId
+from logs.schemas import pose_in_frame
+from logs.writer import LogWriter
+from plant_emulator.plant import Plant
+
+#: frames the plant consumes (kernel filters on SocketCAN)
+ACCEPTED_FRAMES = ("NMT", "ESTOP", "SYNC", "TORQUE_L", "TORQUE_R", "HEARTBEAT_CONTROLLER")
+#: heartbeat period of every emulated node [s]
+HEARTBEAT_S = 0.1
+#: /pose/truth is written every this many cycles (Foxglove message; /plant/truth has all)
+POSE_EVERY = 10
+
+
+class PlantNode:
+    """Serve ``plant`` on ``bus`` and log the truth to ``log``.
+
+    :param period_s: control period [s]
+    :param lockstep: lock-step clock (see the module docstring)
+    """
+
+    def __init__(self, plant: Plant, bus: NodeBus, log: LogWriter, *, period_s: float,
+                 lockstep: bool) -> None:
+        self.plant = plant
+        self.bus = bus
+        self.log = log
+        self.period_s = period_s
+        self.period_ns = int(round(period_s * 1e9))
+        self.lockstep = lockstep
+        self.decoder = protocol.FrameDecoder(ACCEPTED_FRAMES)
+        self.last_seq = -1  # unwrapped seq of the last SYNC
+        self.started = False
+        self.t0_wall = 0.0
+        self.substeps_done = 0
+        self.next_heartbeat = 0.0
+        self.hb_counter = 0
+        self.frames_by_reason: dict[str, int] = {}
+        self._ch_truth = log.channel("/plant/truth")
+        self._ch_pose = log.channel("/pose/truth", "foxglove.PoseInFrame")
+        self._ch_drives = log.channel("/drives/state")
+        self._ch_reject = log.channel("/bus/rejections")
+        self._last_states: list[tuple[int, int, int]] = []
+
+    # -- clock -------------------------------------------------------------------------
+
+    def log_time_ns(self, seq: int | None = None) -> int:
+        """Log time: ``seq * period`` in lock-step (deterministic), wall clock otherwise."""
+        if self.lockstep:
+            return max(self.last_seq if seq is None else seq, 0) * self.period_ns
+        return time.time_ns()
+
+    def _catch_up(self, now: float) -> None:
+        """Integrate the whole substeps elapsed on the wall clock (real time only)."""
+        if self.lockstep or not self.started:
+            return
+        due = int((now - self.t0_wall) / self.plant.substep_s)
+        if due > self.substeps_done:
+            self.plant.advance(due - self.substeps_done)
+            self.substeps_done = due
+
+    # -- frames ------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message) -> None:
+        """Apply one received frame."""
+        decoded = self.decoder.decode(msg)
+        if decoded is None:
+            self._log_rejection()
+            return
+        frame, values = decoded
+        name = frame.name
+        if name == "SYNC":
+            self.on_sync(int(values["seq"]))
+        elif name in ("TORQUE_L", "TORQUE_R"):
+            wheel = 0 if name == "TORQUE_L" else 1
+            self.plant.command_torque(wheel, float(values["torque"]),
+                                      bool(int(values["flags"]) & 1), int(values["seq"]))
+        elif name == "NMT":
+            self.plant.nmt(int(values["command"]), int(values["node"]))
+        elif name == "ESTOP":
+            self.plant.estop(int(values["source_node"]), int(values["reason"]))
+
+    def _log_rejection(self) -> None:
+        reason, frame_id, text = self.decoder.last_rejection
+        self.log.write(self._ch_reject, self.log_time_ns(), {
+            "t": self.plant.t, "reason": reason, "frame_id": frame_id, "text": text,
+            "count": self.decoder.rejected[reason]})
+
+    def on_sync(self, seq16: int) -> None:
+        """Advance (lock-step), sample the sensors, answer, and log the truth."""
+        seq = seq16 if self.last_seq < 0 else protocol.unwrap_seq(self.last_seq, seq16)
+        if seq <= self.last_seq:
+            return  # stale or duplicate SYNC: ignore (counted by the controller's side)
+        if not self.started:
+            self.started = True
+            self.t0_wall = time.perf_counter()
+            self.substeps_done = 0
+            if self.lockstep and seq > 0:
+                self.plant.advance(self.plant_substeps() * seq)
+        elif self.lockstep:
+            self.plant.advance(self.plant_substeps() * (seq - self.last_seq))
+        self.last_seq = seq
+        sample = self.plant.sample(seq)
+        seq16 = seq & 0xFFFF
+        send = self.bus.send
+        # Heartbeats and fixes go before the per-cycle frames: the controller completes a
+        # cycle on the latter, so in lock-step everything of cycle k is consumed in cycle k.
+        if self.lockstep and seq % max(1, int(round(HEARTBEAT_S / self.period_s))) == 0:
+            self.send_heartbeats()
+        for fix in sample.pose_fixes:
+            fseq = fix.sample_seq & 0xFFFF
+            send(self._frame("POSE_FIX_XY", {"x": fix.x, "y": fix.y, "seq": fseq}))
+            send(self._frame("POSE_FIX_HEADING", {"heading": fix.theta, "seq": fseq,
+                                                  "quality": fix.quality}))
+        rate, status = sample.gyro
+        send(self._frame("IMU", {"yaw_rate": rate, "seq": seq16, "status": status}))
+        (c_l, v_l), (c_r, v_r) = sample.encoders
+        send(self._frame("ENCODER_L", {"position": c_l, "velocity": v_l, "seq": seq16}))
+        send(self._frame("ENCODER_R", {"position": c_r, "velocity": v_r, "seq": seq16}))
+        self._log_cycle(seq)
+
+    def plant_substeps(self) -> int:
+        """Substeps per control period."""
+        return int(round(self.period_s / self.plant.substep_s))
+
+    def _frame(self, name: str, values: dict[str, float | int]) -> can.Message:
+        data, clipped = protocol.encode_saturated(name, values)
+        if clipped:
+            self.log.event(self.log_time_ns(), "WARNING", "sensor_clipped",
+                           f"{name}: {', '.join(clipped)} clipped to the frame's range")
+        return can.Message(arbitration_id=protocol.FRAME_BY_NAME[name].frame_id, data=data,
+                           is_extended_id=False)
+
+    def send_heartbeats(self) -> None:
+        """Send one heartbeat per emulated node."""
+        self.hb_counter = (self.hb_counter + 1) & 0xFF
+        for node, state, error in self.plant.node_states():
+            name = f"HEARTBEAT_{NodeId(node).name}"
+            self.bus.send(self._frame(name, {"state": state, "error": error,
+                                             "counter": self.hb_counter}))
+
+    # -- logging -----------------------------------------------------------------------
+
+    def _log_cycle(self, seq: int) -> None:
+        t = seq * self.period_s
+        log_ns = self.log_time_ns(seq)
+        truth = self.plant.truth()
+        record = {"seq": seq, "t": t, "t_plant": self.plant.t, **truth}
+        self.log.write(self._ch_truth, log_ns, record)
+        if seq % POSE_EVERY == 0:
+            xm = truth["x1"] + 0.5 * (truth["x2"] - truth["x1"])
+            ym = truth["y1"] + 0.5 * (truth["y2"] - truth["y1"])
+            self.log.write(self._ch_pose, log_ns, pose_in_frame(log_ns, xm, ym, truth["theta1"]))
+        self._log_events(log_ns, seq)
+
+    def _log_events(self, log_ns: int, seq: int) -> None:
+        for level, name, text in self.plant.pop_events():
+            self.log.event(log_ns, level, name, text)
+        states = self.plant.node_states()
+        if states != self._last_states:
+            for node, state, error in states:
+                self.log.write(self._ch_drives, log_ns, {
+                    "seq": seq, "t": seq * self.period_s, "node": node, "state": state,
+                    "error": error})
+            self._last_states = states
+
+    # -- main loop ---------------------------------------------------------------------
+
+    def serve(self, stop_after_s: float | None = None) -> None:
+        """Serve until interrupted (KeyboardInterrupt/SystemExit) or ``stop_after_s`` of plant time."""
+        while True:
+            now = time.perf_counter()
+            if not self.lockstep or not self.started:
+                if now >= self.next_heartbeat:
+                    self._catch_up(now)
+                    self.send_heartbeats()
+                    self.next_heartbeat = now + HEARTBEAT_S
+            frames = self.bus.recv_all(0.01 if not self.lockstep else 0.05)
+            now = time.perf_counter()
+            self._catch_up(now)
+            for msg in frames:
+                self.handle(msg)
+            if not self.lockstep and self.started:
+                self._log_events(self.log_time_ns(), self.last_seq)
+            self.log.service(0.0005)
+            if stop_after_s is not None and self.plant.t >= stop_after_s:
+                return
+
+
+def initial_pose_from_text(text: str) -> tuple[float, float, float]:
+    """Parse ``X,Y,THETA_DEG`` (midpoint [m], heading [deg]) into (x, y, theta [rad])."""
+    from drivers.errors import ConfigError
+
+    parts: Sequence[str] = text.split(",")
+    try:
+        x, y, theta_deg = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f'expected --initial-pose X,Y,THETA_DEG, but got "{text}"') from None
+    if not all(math.isfinite(v) for v in (x, y, theta_deg)):
+        raise ConfigError(f'expected finite --initial-pose values, but got "{text}"')
+    return x, y, math.radians(theta_deg)
+
+
+def plant_log_path(folder: Path) -> Path:
+    """``plant.mcap`` in the run folder."""
+    return folder / "plant.mcap"

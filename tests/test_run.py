@@ -1,0 +1,136 @@
+"""End to end: ``wmr-hil run`` starts two real processes on a host-local bus."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from logs.reader import read_topic_table
+
+pytestmark = pytest.mark.slow
+
+
+def wmr_hil(*argv: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "wmr_hil", *argv], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def lockstep_run(out: Path, port: int, *extra: str) -> subprocess.CompletedProcess[str]:
+    return wmr_hil("run", "--lockstep", "--duration", "4", "--bus-kwargs", f"port={port}",
+                   "--out", str(out), *extra)
+
+
+def test_lockstep_run_writes_the_run_folder_and_a_summary(tmp_path: Path, bus_port: int) -> None:
+    result = lockstep_run(tmp_path / "run", bus_port)
+    assert result.returncode == 0, result.stderr
+    folder = tmp_path / "run"
+    assert {"plant.mcap", "controller.mcap", "run.json"} <= {p.name for p in folder.iterdir()}
+    run = json.loads((folder / "run.json").read_text())
+    assert set(run["robot"]) == {"m_c", "m_w", "m_prime", "r", "b", "d", "w", "l"}
+    assert set(run["nominal"]) == set(run["robot"])
+    assert run["controller_stats"]["cycles"] == 4000
+    assert "tracking" in result.stdout and "deadlines" in result.stdout
+    cycle = read_topic_table(folder / "controller.mcap", "/control/cycle")
+    truth = read_topic_table(folder / "plant.mcap", "/plant/truth")
+    assert list(cycle["seq"]) == list(range(4000))
+    assert list(truth["seq"]) == list(range(4000))
+
+
+def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
+                                                               bus_port: int) -> None:
+    for name, port in (("a", bus_port), ("b", bus_port + 1), ("c", bus_port + 2)):
+        seed = "7" if name != "c" else "8"
+        result = lockstep_run(tmp_path / name, port, "--seed", seed)
+        assert result.returncode == 0, result.stderr
+    for log in ("plant.mcap", "controller.mcap"):
+        a, b, c = ((tmp_path / n / log).read_bytes() for n in "abc")
+        assert a == b, f"{log} differs between two runs with the same seed"
+        assert a != c, f"{log} is the same for different seeds: the seed has no effect"
+
+
+def _start_realtime(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], dict[str, int]]:
+    proc = subprocess.Popen([sys.executable, "-m", "wmr_hil", "run", "--duration", "60",
+                             "--bus-kwargs", f"port={port}", "--out", str(tmp_path / "rt")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run_json = tmp_path / "rt" / "run.json"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if run_json.exists():
+            data = json.loads(run_json.read_text())
+            if "pids" in data and "controller" in data and (
+                    tmp_path / "rt" / "controller.mcap").exists():
+                time.sleep(1.5)  # well into the run
+                return proc, data["pids"]
+        time.sleep(0.1)
+    proc.kill()
+    raise AssertionError("the run did not start within 30 s")
+
+
+@pytest.mark.parametrize("victim", ["plant", "controller"])
+def test_sigkill_of_either_child_ends_the_run_with_a_one_line_error(
+        tmp_path: Path, bus_port: int, victim: str) -> None:
+    proc, pids = _start_realtime(tmp_path, bus_port)
+    assert proc.poll() is None, f"the run ended before the kill: {proc.communicate()[1]}"
+    os.kill(pids[victim], signal.SIGKILL)
+    try:
+        _, stderr = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("wmr-hil run hung after a child was killed")
+    assert proc.returncode != 0
+    errors = [line for line in stderr.splitlines() if line.startswith("wmr-hil: error:")]
+    assert len(errors) == 1, stderr
+    assert "SIGKILL" in errors[0]
+    assert "Traceback" not in stderr
+    other = "controller" if victim == "plant" else "plant"
+    with pytest.raises(ProcessLookupError):
+        os.kill(pids[other], 0)
+
+
+def test_processes_run_alone_in_two_terminals(tmp_path: Path, bus_port: int) -> None:
+    bus = ["--bus-kwargs", f"port={bus_port}", "--lockstep", "--out", str(tmp_path)]
+    plant = subprocess.Popen([sys.executable, "-m", "plant_emulator", *bus],
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        ctrl = subprocess.run([sys.executable, "-m", "controller", *bus, "--duration", "2",
+                               "--progress", "none"], capture_output=True, text=True,
+                              timeout=120)
+        assert ctrl.returncode == 0, ctrl.stderr
+    finally:
+        plant.send_signal(signal.SIGINT)
+        plant.wait(20)
+    assert plant.returncode == 0
+    truth = read_topic_table(tmp_path / "plant.mcap", "/plant/truth")
+    assert truth["seq"].size == 2000
+
+
+def test_controller_without_plant_times_out_with_a_hint(tmp_path: Path, bus_port: int) -> None:
+    result = subprocess.run([sys.executable, "-m", "controller", "--bus-kwargs",
+                             f"port={bus_port}", "--duration", "1", "--out", str(tmp_path)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 3
+    assert result.stderr.strip().splitlines()[-1].startswith(
+        "wmr-controller: error: no heartbeat from the plant")
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["--rate", "-5"], "--rate"),
+    (["--duration", "0"], "--duration"),
+    (["--trajectory", "no-such-trajectory"], "no-such-trajectory"),
+    (["--config", "/nonexistent.toml"], "no such file"),
+    (["--bus-kwargs", "hop_limit=1", "-i", "udp_multicast"], "hop_limit"),
+])
+def test_bad_input_gets_one_line_and_status_2(tmp_path: Path, argv: list[str], text: str
+                                              ) -> None:
+    result = wmr_hil("run", "--out", str(tmp_path / "x"), *argv, timeout=60)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and text in lines[0], result.stderr
+    assert not (tmp_path / "x").exists(), "a refused run must not leave a half-written folder"

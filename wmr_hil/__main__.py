@@ -1,0 +1,228 @@
+"""``wmr-hil``: run the plant emulator and the controller as two OS processes on one bus.
+
+``wmr-hil run`` starts ``python -m plant_emulator`` and ``python -m controller`` with the same
+bus and run flags and one run folder, supervises them (a child that dies takes the run down
+with a one-line message), forwards Ctrl-C, and prints a summary table at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from controller.laws import CONTROLLER_NAMES
+from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
+from drivers.bus import resolve_bus
+from drivers.cli import (add_run_arguments, prepare_run_folder, resolve_run_options, run_main,
+                         update_run_json)
+from drivers.errors import DriverFaultError
+from drivers.robot import load_robot
+from logs.summary import format_summary_table, summarize_run
+
+#: how long a child gets to finish after SIGINT/SIGTERM before it is killed [s]
+GRACE_S = 5.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the ``wmr-hil`` argument parser."""
+    parser = argparse.ArgumentParser(prog="wmr-hil", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    run = sub.add_parser("run", help="run plant emulator and controller on one bus",
+                         description=__doc__.split("\n\n")[1])
+    add_run_arguments(run)
+    group = run.add_argument_group("scenario and control")
+    group.add_argument("--trajectory", metavar="NAME|FILE",
+                       help=f"one of {', '.join(TRAJECTORY_NAMES)}, or a CSV/TOML file")
+    group.add_argument("--controller", metavar="NAME",
+                       help=f"one of {', '.join(CONTROLLER_NAMES)}")
+    group.add_argument("--scenario", help="ideal, default, mismatch or payload")
+    group.add_argument("--initial-pose", metavar="X,Y,THETA_DEG",
+                       help="initial axle-midpoint pose (default: 0.3 m / 15 deg off the "
+                            "reference start)")
+    return parser
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _child_args(args: argparse.Namespace, argv: Sequence[str], folder: Path,
+                bus_kwargs: dict[str, Any]) -> list[str]:
+    """The flags both children get: everything given, plus the run folder and bus port."""
+    out: list[str] = []
+    skip = {"run"}
+    items = list(argv)
+    i = 0
+    while i < len(items):
+        item = items[i]
+        if item in skip:
+            i += 1
+            continue
+        if item in ("--out", "--initial-pose", "--trajectory", "--controller", "--scenario"):
+            i += 2
+            continue
+        if item.startswith(("--out=", "--initial-pose=", "--trajectory=", "--controller=",
+                            "--scenario=")):
+            i += 1
+            continue
+        if item == "--bus-kwargs":
+            i += 1
+            while i < len(items) and not items[i].startswith("-"):
+                i += 1
+            continue
+        out.append(item)
+        i += 1
+    out += ["--out", str(folder)]
+    if bus_kwargs:
+        out += ["--bus-kwargs", *(f"{k}={v}" for k, v in sorted(bus_kwargs.items()))]
+    return out
+
+
+def _render_progress(line: str, live: bool) -> None:
+    try:
+        p = json.loads(line)
+    except json.JSONDecodeError:
+        return
+    if live:
+        err = "   n/a  " if p["err_m"] is None else f"{p['err_m'] * 1000:7.1f} mm"
+        print(f"\r  {p['t']:6.1f}/{p['total']:.0f} s   est. tracking error {err}   "
+              f"deadline misses {p['misses']}  ", end="", file=sys.stderr, flush=True)
+
+
+def _signal_name(status: int) -> str:
+    if status < 0:
+        return f"signal {signal.Signals(-status).name}"
+    return f"status {status}"
+
+
+def _stop(proc: subprocess.Popen[bytes], sig: int) -> None:
+    if proc.poll() is None:
+        try:
+            proc.send_signal(sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(GRACE_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """Run both processes; return the exit status."""
+    options = resolve_run_options(args)
+    description = load_robot(options.robot)
+    trajectory = make_trajectory(args.trajectory or options.trajectory, description.robot,
+                                 duration_s=options.duration_s,
+                                 options=options.tables.get("trajectory"))
+    check_feasible(trajectory, description.robot, description.drives, options.duration_s)
+    choice = resolve_bus(args)
+    bus_kwargs = dict(getattr(args, "bus_kwargs", {}) or {})
+    if choice.interface == "udp_multicast" and "port" not in bus_kwargs:
+        bus_kwargs["port"] = _free_udp_port()
+    folder = prepare_run_folder(options.out)
+    common = _child_args(args, argv, folder, bus_kwargs)
+    x, y, theta = trajectory.start_pose()
+    plant_cmd = [sys.executable, "-m", "plant_emulator", *common]
+    if args.scenario:
+        plant_cmd += ["--scenario", args.scenario]
+    if args.initial_pose:
+        plant_cmd += [f"--initial-pose={args.initial_pose}"]
+    else:
+        plant_cmd += [f"--start-pose={x!r},{y!r},{math.degrees(theta)!r}"]
+    ctrl_cmd = [sys.executable, "-m", "controller", *common, "--progress", "jsonl"]
+    if args.trajectory:
+        ctrl_cmd += ["--trajectory", args.trajectory]
+    if args.controller:
+        ctrl_cmd += ["--controller", args.controller]
+    launch = time.time()
+    env = {**os.environ, "WMR_LAUNCH_TIME": repr(launch)}
+    update_run_json(folder, {"run": {"command": ["wmr-hil", *argv], "launched_unix": launch,
+                                     "plant_argv": plant_cmd[1:], "controller_argv":
+                                     ctrl_cmd[1:], "bus": choice.to_dict()}})
+    live = sys.stderr.isatty()
+    print(f"wmr-hil: run folder {folder}", file=sys.stderr)
+    plant = subprocess.Popen(plant_cmd, env=env, start_new_session=True)
+    ctrl = subprocess.Popen(ctrl_cmd, env=env, stdout=subprocess.PIPE,
+                            start_new_session=True)
+    assert ctrl.stdout is not None
+    update_run_json(folder, {"pids": {"supervisor": os.getpid(), "plant": plant.pid,
+                                      "controller": ctrl.pid}})
+    status = _supervise(plant, ctrl, ctrl.stdout, live)
+    if live:
+        print(file=sys.stderr)
+    if status != 0:
+        return status
+    summary = summarize_run(folder)
+    update_run_json(folder, {"summary": summary})
+    print(format_summary_table(summary))
+    return 0
+
+
+def _supervise(plant: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
+               ctrl_out: IO[bytes], live: bool) -> int:
+    """Wait for the controller to finish, watching both; return the run's exit status."""
+    selector = selectors.DefaultSelector()
+    os.set_blocking(ctrl_out.fileno(), False)
+    selector.register(ctrl_out, selectors.EVENT_READ)
+    buffer = b""
+    interrupted = False
+    try:
+        while True:
+            for _key, _ in selector.select(0.1):
+                chunk = ctrl_out.read()
+                if chunk:
+                    buffer += chunk
+                    *lines, buffer = buffer.split(b"\n")
+                    for line in lines:
+                        _render_progress(line.decode(errors="replace"), live)
+            if ctrl.poll() is not None:
+                break
+            if plant.poll() is not None:
+                _stop(ctrl, signal.SIGTERM)
+                raise DriverFaultError(f"the plant emulator (pid {plant.pid}) exited with "
+                                       f"{_signal_name(plant.returncode)} during the run; "
+                                       "controller stopped")
+    except KeyboardInterrupt:
+        interrupted = True
+        _stop(ctrl, signal.SIGINT)
+    finally:
+        _stop(plant, signal.SIGTERM)
+        selector.close()
+    if interrupted:
+        print("wmr-hil: interrupted; both processes stopped, logs finished", file=sys.stderr)
+        return 130
+    if ctrl.returncode != 0:
+        if ctrl.returncode < 0:
+            raise DriverFaultError(f"the controller (pid {ctrl.pid}) exited with "
+                                   f"{_signal_name(ctrl.returncode)} during the run; "
+                                   "plant emulator stopped")
+        print(f"wmr-hil: controller exited with status {ctrl.returncode}; plant emulator "
+              "stopped", file=sys.stderr)
+        return ctrl.returncode
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``wmr-hil``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    return run_main("wmr-hil", parser, lambda args: run(args, argv), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
