@@ -55,6 +55,11 @@ POSE_RESET_AFTER = 5
 #: Variance of omega [(rad/s)²] before the first odometry interval (any large value).
 _OMEGA_INITIAL_VARIANCE = 1.0
 
+#: Floor of every measurement standard deviation (m, rad, rad/s): an exact sensor (spec 0)
+#: still gives an invertible S.
+_MIN_STD = 1.0e-6
+
+_F_TEMPLATE = np.diag([1.0, 1.0, 1.0, 0.0, 1.0])  # omega' does not depend on omega
 _H_GYRO = np.array([[0.0, 0.0, 0.0, 1.0, 1.0]])
 _H_POSE = np.eye(3, 5)
 
@@ -157,7 +162,7 @@ def _h_pose(x: np.ndarray) -> np.ndarray:
 class _Cycle:
     """One ring-buffer entry: the inputs of one cycle and the filter state after it."""
 
-    __slots__ = ("seq", "dt", "dphi", "U", "gyro", "fixes", "x", "P")
+    __slots__ = ("P", "U", "dphi", "dt", "fixes", "gyro", "seq", "x")
 
     def __init__(
         self, seq: int, dt: float, dphi: tuple[float, float] | None, gyro: float | None
@@ -209,8 +214,10 @@ class PoseEKF:
     Attributes
     ----------
     kf : filterpy.kalman.ExtendedKalmanFilter
-        The filter: ``kf.x`` numpy.array(5,), ``kf.P`` numpy.array(5, 5), ``kf.F``,
-        ``kf.Q`` of the last prediction, ``kf.y``, ``kf.S``, ``kf.K`` of the last update.
+        The filter, for inspection (read-only: its arrays are shared with the ring buffer):
+        ``kf.x`` numpy.array(5,), ``kf.P`` numpy.array(5, 5), ``kf.F``, ``kf.Q`` of the last
+        prediction, ``kf.y``, ``kf.S``, ``kf.K`` of the last update. After a delayed fix they
+        belong to the last re-propagated cycle, which is the current one.
     rejected : collections.Counter[str]
         Rejections per reason: ``"pose"``, ``"gyro"`` (gated out), ``"pose_stale"`` (sampled
         before the ring buffer), ``"pose_future"`` (sampled after this cycle),
@@ -258,12 +265,10 @@ class PoseEKF:
         self._unmodelled = q_scale * UNMODELLED_VARIANCE_PER_S
         self._var_bias_per_s = q_scale * gyro.bias_random_walk**2
         self._gyro_limit = gyro.range_rad_s - 0.5 * gyro.resolution
-        self._R_gyro = np.array(
-            [[gyro.noise_density**2 / period_s + gyro.resolution**2 / 12.0]]
-        )
-        self._R_pose = np.diag(
-            [pose.sigma_xy_m**2, pose.sigma_xy_m**2, pose.sigma_theta_rad**2]
-        )
+        var_gyro = gyro.noise_density**2 / period_s + gyro.resolution**2 / 12.0
+        self._R_gyro = np.array([[max(var_gyro, _MIN_STD**2)]])
+        var_xy = max(pose.sigma_xy_m, _MIN_STD) ** 2
+        self._R_pose = np.diag([var_xy, var_xy, max(pose.sigma_theta_rad, _MIN_STD) ** 2])
         self._var_bias_initial = gyro.bias_initial**2
         self.gate = {
             "gyro": float(chi2.ppf(gate_probability, 1)),
@@ -353,7 +358,7 @@ class PoseEKF:
         if self._valid and previous is not None and previous.x is not None:
             self._load(previous)
             self._predict(dt, dphi, cycle.U)
-            if gyro_z is not None and dphi is not None:
+            if gyro_z is not None:  # implies a one-cycle odometry interval
                 innovation = self._update_gyro(gyro_z)
                 innovations.append(innovation)
                 if innovation.accepted:
@@ -431,10 +436,9 @@ class PoseEKF:
         thm = th + 0.5 * dth
         c, s = math.cos(thm), math.sin(thm)
         kf.x = np.array([x + ds * c, y + ds * s, th + dth, dth / dt, bg])
-        F = np.eye(5)
+        F = _F_TEMPLATE.copy()
         F[0, 2] = -ds * s
         F[1, 2] = ds * c
-        F[3, 3] = 0.0
         hr = 0.5 * r
         hk = 0.5 * k * ds
         G = np.array(
