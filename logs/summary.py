@@ -1,8 +1,15 @@
-"""Run summaries: tracking, timing, estimator and bus figures from a run folder's logs.
+"""Run summaries: tracking, timing, estimator, bus and fault figures from a run folder's logs.
 
-Tracking error is that of the axle midpoint, truth (``/plant/truth``, plant.mcap) against the
-reference (``/control/reference``, controller.mcap), joined on ``seq``; figures after
-``window_start_s`` are the steady state. Timing comes from ``/control/cycle``.
+Tracking error is that of the axle midpoint: the truth's midpoint of the wheel contact points
+(x1, y1), (x2, y2) (``/plant/truth``, plant.mcap) against the reference midpoint
+(x_mr, y_mr) (``/control/reference``, controller.mcap), joined on ``seq``; heading error is
+θ − θr wrapped to [−π, π). Figures after ``window_start_s`` are the steady state. Timing comes
+from ``/control/cycle``; the estimator is the EKF posterior (``/estimator/state``) against the
+truth, and its gate from ``/estimator/innovation``. Faults are the WARNING-or-worse events of
+both ``/events`` channels and the rejected frames of both ``/bus/rejections`` channels.
+
+:class:`RunLogs` reads each topic once and keeps it, so that the summary and the report share
+one pass per topic.
 """
 
 from __future__ import annotations
@@ -16,10 +23,18 @@ from typing import Any
 import numpy as np
 
 from drivers import protocol
-from logs.reader import read_topic_table
+from drivers.errors import ConfigError
+from logs.reader import LogFileError, read_messages, read_topic_table
+from logs.schemas import LogLevel
 
 #: error band for the settling time [m]
 SETTLE_BAND_M = 0.05
+#: log files of a run folder, by process
+LOG_FILES = {"plant": "plant.mcap", "controller": "controller.mcap"}
+#: probability mass of the consistency bands of NEES and NIS [-]
+CONSISTENCY_LEVEL = 0.95
+
+Table = dict[str, np.ndarray]
 
 
 def frame_bits(dlc: int) -> int:
@@ -49,127 +64,409 @@ def native_frame_rates(rate_hz: float, fix_rate_hz: float = 20.0,
     return rates
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
+class RunLogs:
+    """The logs of one run folder, each topic read on first use and then kept.
+
+    Parameters
+    ----------
+    folder : path-like
+        A run folder written by ``wmr-hil run`` (``plant.mcap``, ``controller.mcap``,
+        ``run.json``).
+
+    Raises
+    ------
+    ConfigError
+        If ``folder`` does not exist, is not a directory or holds neither log file.
+    LogFileError
+        If ``run.json`` exists but is not a JSON object.
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        if not self.folder.exists():
+            raise ConfigError(f'Run folder "{folder}" does not exist')
+        if not self.folder.is_dir():
+            raise ConfigError(f'Expected a run folder, but "{folder}" is not a directory')
+        if not any((self.folder / name).exists() for name in LOG_FILES.values()):
+            raise ConfigError(f'Expected a run folder with {" and ".join(LOG_FILES.values())}'
+                              f', but "{folder}" has neither')
+        #: the run's ``run.json`` ({} when it is missing, as after a crash)
+        self.run_json: dict[str, Any] = _read_run_json(self.folder / "run.json")
+        self._tables: dict[tuple[str, str], Table] = {}
+
+    @property
+    def name(self) -> str:
+        """The run folder's name."""
+        return self.folder.resolve().name
+
+    def path(self, process: str) -> Path:
+        """Path of ``process``'s log (``"plant"`` or ``"controller"``)."""
+        return self.folder / LOG_FILES[process]
+
+    def table(self, process: str, topic: str) -> Table:
+        """``topic`` of ``process``'s log as columns (:func:`logs.reader.read_topic_table`)."""
+        key = (process, topic)
+        if key not in self._tables:
+            self._tables[key] = read_topic_table(self.path(process), topic)
+        return self._tables[key]
+
+    @property
+    def lockstep(self) -> bool:
+        """Whether the run used the lock-step clock (timing fields are then zero)."""
+        return bool(self.run_json.get("controller", {}).get("lockstep", False))
+
+    @property
+    def torque_limit_Nm(self) -> float | None:
+        """The controller's torque limit per wheel [N m], from ``run.json`` (None if absent)."""
+        drives = self.run_json.get("controller", {}).get("description", {}).get("drives", {})
+        limit = drives.get("torque_limit_Nm")
+        return None if limit is None else float(limit)
+
+
+def _read_run_json(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise LogFileError(f'Cannot read "{path}": {error}') from None
+    if not isinstance(data, dict):
+        raise LogFileError(f'Expected a JSON object in "{path}", but got {type(data).__name__}')
+    return data
+
+
+def _as_run(run: str | Path | RunLogs) -> RunLogs:
+    return run if isinstance(run, RunLogs) else RunLogs(run)
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Wrap angles [rad] to [−π, π)."""
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _finite(values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    return values[np.isfinite(values)]
+
+
 def _percentile(values: np.ndarray, q: float) -> float | None:
+    values = _finite(values)
     return float(np.percentile(values, q)) if values.size else None
 
 
 def _rms(values: np.ndarray) -> float | None:
+    values = _finite(values)
     return float(np.sqrt(np.mean(values**2))) if values.size else None
 
 
-def summarize_run(folder: str | Path, window_start_s: float | None = None) -> dict[str, Any]:
+def _max(values: np.ndarray) -> float | None:
+    values = _finite(values)
+    return float(values.max()) if values.size else None
+
+
+def _mean(values: np.ndarray) -> float | None:
+    values = _finite(values)
+    return float(values.mean()) if values.size else None
+
+
+def settle_time(t: np.ndarray, error: np.ndarray, band: float = SETTLE_BAND_M) -> float | None:
+    """Time from ``t[0]`` [s] after which ``error`` enters ``band`` and stays there.
+
+    Returns None when the error is outside the band at the last sample (never settled) or
+    there are no samples.
+    """
+    if not error.size or not error[-1] <= band:
+        return None
+    outside = np.nonzero(~(error <= band))[0]
+    start = outside[-1] + 1 if outside.size else 0
+    return float(t[start] - t[0])
+
+
+def tracking_errors(run: str | Path | RunLogs) -> Table:
+    """Tracking errors per joined cycle.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray, each shape (n,)
+        ``seq``; ``t`` [s]; the truth's axle midpoint ``x``, ``y`` [m] and heading
+        ``theta`` [rad]; the reference's ``x_r``, ``y_r`` [m], ``theta_r`` [rad];
+        ``position_m`` (distance of the midpoints) and ``heading_rad`` (θ − θr, wrapped).
+    """
+    run = _as_run(run)
+    truth = run.table("plant", "/plant/truth")
+    ref = run.table("controller", "/control/reference")
+    seq, i_truth, i_ref = np.intersect1d(truth["seq"], ref["seq"], return_indices=True)
+    x = 0.5 * (truth["x1"][i_truth] + truth["x2"][i_truth])
+    y = 0.5 * (truth["y1"][i_truth] + truth["y2"][i_truth])
+    theta = truth["theta1"][i_truth]
+    x_r, y_r, theta_r = ref["x_mr"][i_ref], ref["y_mr"][i_ref], ref["theta_r"][i_ref]
+    return {"seq": seq, "t": ref["t"][i_ref], "x": x, "y": y, "theta": theta, "x_r": x_r,
+            "y_r": y_r, "theta_r": theta_r, "position_m": np.hypot(x - x_r, y - y_r),
+            "heading_rad": wrap_angle(theta - theta_r)}
+
+
+def estimator_errors(run: str | Path | RunLogs) -> Table:
+    """EKF errors against the truth per joined cycle where the filter is initialised.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray, each shape (n,)
+        ``seq``, ``t`` [s], the estimate ``x``, ``y`` [m], ``theta`` [rad], the errors
+        ``ex``, ``ey`` [m], ``etheta`` [rad] (estimate − truth, wrapped) and ``nees`` (pose
+        NEES e' P⁻¹ e with e = (ex, ey, etheta); NaN where P is singular) [-].
+    """
+    run = _as_run(run)
+    truth = run.table("plant", "/plant/truth")
+    est = run.table("controller", "/estimator/state")
+    _, i_truth, i_est = np.intersect1d(truth["seq"], est["seq"], return_indices=True)
+    valid = est["valid"][i_est].astype(bool)
+    i_truth, i_est = i_truth[valid], i_est[valid]
+    ex = est["x"][i_est] - 0.5 * (truth["x1"][i_truth] + truth["x2"][i_truth])
+    ey = est["y"][i_est] - 0.5 * (truth["y1"][i_truth] + truth["y2"][i_truth])
+    etheta = wrap_angle(est["theta"][i_est] - truth["theta1"][i_truth])
+    errors = np.stack([ex, ey, etheta], axis=-1)
+    covariances = np.asarray(est["P"], dtype=float).reshape(-1, 3, 3)[i_est]
+    nees = np.full(ex.shape, np.nan)
+    for k in range(ex.size):
+        try:
+            nees[k] = errors[k] @ np.linalg.solve(covariances[k], errors[k])
+        except np.linalg.LinAlgError:
+            continue
+    return {"seq": est["seq"][i_est], "t": est["t"][i_est], "x": est["x"][i_est],
+            "y": est["y"][i_est], "theta": est["theta"][i_est], "ex": ex, "ey": ey,
+            "etheta": etheta, "nees": nees}
+
+
+def innovations_by_sensor(run: str | Path | RunLogs) -> dict[str, Table]:
+    """EKF updates per sensor: ``t`` [s], ``nis`` [-], ``accepted`` and ``dof`` (dim_z)."""
+    run = _as_run(run)
+    table = run.table("controller", "/estimator/innovation")
+    result: dict[str, Table] = {}
+    if not table["t"].size:
+        return result
+    dims = np.array([len(value) for value in table["innovation"]]) \
+        if table["innovation"].ndim == 1 else np.full(table["t"].size,
+                                                       table["innovation"].shape[1])
+    for sensor in dict.fromkeys(table["sensor"].tolist()):
+        rows = table["sensor"] == sensor
+        result[str(sensor)] = {"t": table["t"][rows], "nis": table["nis"][rows],
+                               "accepted": table["accepted"][rows].astype(bool),
+                               "dof": dims[rows]}
+    return result
+
+
+def chi2_band(dof: int, level: float = CONSISTENCY_LEVEL) -> tuple[float, float]:
+    """Two-sided ``level`` interval of a chi-square variable with ``dof`` degrees of freedom."""
+    from scipy.stats import chi2
+
+    tail = 0.5 * (1.0 - level)
+    return float(chi2.ppf(tail, dof)), float(chi2.ppf(1.0 - tail, dof))
+
+
+def _in_band(values: np.ndarray, dof: int) -> float | None:
+    values = _finite(values)
+    if not values.size:
+        return None
+    low, high = chi2_band(dof)
+    return float(np.mean((values >= low) & (values <= high)))
+
+
+def fault_events(run: str | Path | RunLogs) -> list[dict[str, Any]]:
+    """WARNING-or-worse ``/events`` of both logs, in time order.
+
+    Each item: ``process``, ``t`` [s, log time], ``level`` (name), ``name``, ``message``.
+    """
+    run = _as_run(run)
+    events: list[dict[str, Any]] = []
+    for process in LOG_FILES:
+        if not run.path(process).exists():
+            continue
+        for _, log_time, message in read_messages(run.path(process), ["/events"]):
+            level = int(message.get("level", 0))
+            if level >= LogLevel.WARNING:
+                events.append({"process": process, "t": log_time * 1e-9,
+                               "level": LogLevel(level).name, "name": message.get("name", ""),
+                               "message": message.get("message", "")})
+    return sorted(events, key=lambda event: event["t"])
+
+
+def rejected_frames(run: str | Path | RunLogs) -> dict[str, dict[str, int]]:
+    """Rejected frames per process and reason (``/bus/rejections``, else ``run.json``)."""
+    run = _as_run(run)
+    result: dict[str, dict[str, int]] = {}
+    for process in LOG_FILES:
+        counts: dict[str, int] = {
+            str(reason): int(count) for reason, count in
+            run.run_json.get(f"{process}_stats", {}).get("rejected_frames", {}).items()}
+        if run.path(process).exists():
+            for _, _, message in read_messages(run.path(process), ["/bus/rejections"]):
+                reason = str(message["reason"])
+                counts[reason] = max(counts.get(reason, 0), int(message["count"]))
+        result[process] = counts
+    return result
+
+
+def summarize_run(folder: str | Path | RunLogs,
+                  window_start_s: float | None = None) -> dict[str, Any]:
     """Return the summary of the run in ``folder`` (see ``wmr-logs summary --json``).
 
-    :param window_start_s: start of the steady-state window [s]; default a third of the
-        run, at most 20 s
-    :raises logs.reader.LogFileError: for a missing or unreadable log
+    Parameters
+    ----------
+    folder : path-like or RunLogs
+        The run folder.
+    window_start_s : float, optional
+        Start of the steady-state window [s]; default a third of the run, at most 20 s.
+
+    Raises
+    ------
+    ConfigError
+        If ``folder`` is not a run folder.
+    LogFileError
+        For a missing or unreadable log.
     """
-    folder = Path(folder)
-    run_json = json.loads((folder / "run.json").read_text()) if (folder / "run.json").exists() \
-        else {}
-    truth = read_topic_table(folder / "plant.mcap", "/plant/truth")
-    ref = read_topic_table(folder / "controller.mcap", "/control/reference")
-    cycle = read_topic_table(folder / "controller.mcap", "/control/cycle")
-    est = read_topic_table(folder / "controller.mcap", "/estimator/state")
-    seq, i_truth, i_ref = np.intersect1d(truth["seq"], ref["seq"], return_indices=True)
-    t = ref["t"][i_ref]
-    duration = float(t[-1]) if t.size else 0.0
+    run = _as_run(folder)
+    err = tracking_errors(run)
+    t = err["t"]
+    duration = float(t[-1] - t[0]) if t.size else 0.0
     if window_start_s is None:
         window_start_s = min(20.0, duration / 3.0)
-    xm = 0.5 * (truth["x1"][i_truth] + truth["x2"][i_truth])
-    ym = 0.5 * (truth["y1"][i_truth] + truth["y2"][i_truth])
-    pos_err = np.hypot(xm - ref["x_mr"][i_ref], ym - ref["y_mr"][i_ref])
-    head_err = _wrap(truth["theta1"][i_truth] - ref["theta_r"][i_ref])
     steady = t >= window_start_s
-    outside = np.nonzero(pos_err > SETTLE_BAND_M)[0]
-    if not pos_err.size or outside.size == pos_err.size:
-        settle = None
-    else:
-        settle = float(t[outside[-1] + 1]) if outside.size else float(t[0])
+    rms_heading = _rms(err["heading_rad"][steady])
     tracking = {
-        "rms_position_m": _rms(pos_err[steady]),
-        "max_position_m": float(pos_err[steady].max()) if steady.any() else None,
-        "rms_heading_deg": (math.degrees(_rms(head_err[steady]) or 0.0)
-                            if steady.any() else None),
-        "settle_time_s": settle,
+        "rms_position_m": _rms(err["position_m"][steady]),
+        "max_position_m": _max(err["position_m"][steady]),
+        "rms_heading_deg": None if rms_heading is None else math.degrees(rms_heading),
+        "settle_time_s": settle_time(t, err["position_m"]),
         "window_start_s": window_start_s,
-        "cycles_joined": int(seq.size),
+        "cycles_joined": int(err["seq"].size),
     }
+    cycle = run.table("controller", "/control/cycle")
     lateness = cycle["lateness_us"]
-    rate = float(run_json.get("controller", {}).get("rate_hz", 0.0)) or (
+    rate = float(run.run_json.get("controller", {}).get("rate_hz", 0.0)) or (
         1e6 / float(np.median(cycle["period_us"])) if cycle["period_us"].size else 1000.0)
-    lockstep = bool(run_json.get("controller", {}).get("lockstep", False))
-    loads = {f"bus_load_{name}": estimate_bus_load(native_frame_rates(rate), bitrate)
-             for name, bitrate in (("500k", 500e3), ("1mbit", 1e6))}
     timing = {
-        "lockstep": lockstep,
+        "lockstep": run.lockstep,
         "cycles": int(cycle["seq"].size),
         "lateness_p50_us": _percentile(lateness, 50),
         "lateness_p99_us": _percentile(lateness, 99),
         "lateness_p999_us": _percentile(lateness, 99.9),
-        "lateness_max_us": float(lateness.max()) if lateness.size else None,
+        "lateness_max_us": _max(lateness),
         "deadline_misses": int(np.sum(cycle["deadline_miss"])),
         "skipped_slots": int(np.sum(cycle["skipped"])),
         "latency_p50_us": _percentile(cycle["latency_us"], 50),
         "latency_p99_us": _percentile(cycle["latency_us"], 99),
         "compute_p99_us": _percentile(cycle["compute_us"], 99),
-        "bus_load_500k": loads["bus_load_500k"],
-        "bus_load_1mbit": loads["bus_load_1mbit"],
+        "bus_load_500k": estimate_bus_load(native_frame_rates(rate), 500e3),
+        "bus_load_1mbit": estimate_bus_load(native_frame_rates(rate), 1e6),
     }
-    seq_e, i_t2, i_e = np.intersect1d(truth["seq"], est["seq"], return_indices=True)
-    valid = est["valid"][i_e].astype(bool)
-    ex = est["x"][i_e] - 0.5 * (truth["x1"][i_t2] + truth["x2"][i_t2])
-    ey = est["y"][i_e] - 0.5 * (truth["y1"][i_t2] + truth["y2"][i_t2])
-    eth = _wrap(est["theta"][i_e] - truth["theta1"][i_t2])
-    nees = []
-    for k in np.nonzero(valid)[0]:
-        P = np.asarray(est["P"][i_e][k], dtype=float).reshape(3, 3)
-        e = np.array([ex[k], ey[k], eth[k]])
-        try:
-            nees.append(float(e @ np.linalg.solve(P, e)))
-        except np.linalg.LinAlgError:
-            continue
-    stats = run_json.get("controller_stats", {})
+    est = estimator_errors(run)
+    rms_est_heading = _rms(est["etheta"])
+    sensors: dict[str, dict[str, Any]] = {
+        sensor: {"updates": int(rows["t"].size),
+                 "rejected": int(np.sum(~rows["accepted"])),
+                 "dof": int(rows["dof"][0]),
+                 "nis_mean": _mean(rows["nis"][rows["accepted"]]),
+                 "nis_in_band_95": _in_band(rows["nis"][rows["accepted"]],
+                                            int(rows["dof"][0]))}
+        for sensor, rows in innovations_by_sensor(run).items()
+    }
     estimator = {
-        "rms_position_m": _rms(np.hypot(ex, ey)[valid]),
-        "rms_heading_deg": math.degrees(_rms(eth[valid]) or 0.0) if valid.any() else None,
-        "nees_mean": float(np.mean(nees)) if nees else None,
-        "rejected": int(sum(stats.get("estimator_rejected", {}).values())),
+        "rms_position_m": _rms(np.hypot(est["ex"], est["ey"])),
+        "rms_heading_deg": None if rms_est_heading is None else math.degrees(rms_est_heading),
+        "nees_mean": _mean(est["nees"]),
+        "nees_in_band_95": _in_band(est["nees"], 3),
+        "rejected": sum(int(sensor["rejected"]) for sensor in sensors.values()),
+        "sensors": sensors,
     }
-    return {"tracking": tracking, "timing": timing, "estimator": estimator,
-            "faults": {"exit_reason": stats.get("exit_reason"),
-                       "rejected_frames": stats.get("rejected_frames", {}),
-                       "missing_sensor_cycles": stats.get("missing_sensor_cycles")},
-            "launch_to_first_sync_s": stats.get("launch_to_first_sync_s")}
+    stats = run.run_json.get("controller_stats", {})
+    events = fault_events(run)
+    faults = {
+        "exit_reason": stats.get("exit_reason"),
+        "events": events,
+        "warnings": sum(event["level"] == "WARNING" for event in events),
+        "errors": sum(event["level"] != "WARNING" for event in events),
+        "rejected_frames": rejected_frames(run),
+        "missing_sensor_cycles": stats.get("missing_sensor_cycles"),
+    }
+    return {"run": run.name, "tracking": tracking, "timing": timing, "estimator": estimator,
+            "faults": faults, "launch_to_first_sync_s": stats.get("launch_to_first_sync_s")}
+
+
+def _fmt(value: Any, scale: float = 1.0, fmt: str = ".2f") -> str:
+    return "n/a" if value is None else format(value * scale, fmt)
+
+
+#: rows of :func:`key_figures`: (label, section, key, scale, format)
+KEY_FIGURES: tuple[tuple[str, str, str, float, str], ...] = (
+    ("tracking RMS position [mm]", "tracking", "rms_position_m", 1e3, ".2f"),
+    ("tracking max position [mm]", "tracking", "max_position_m", 1e3, ".2f"),
+    ("tracking RMS heading [deg]", "tracking", "rms_heading_deg", 1.0, ".3f"),
+    ("settle time (5 cm) [s]", "tracking", "settle_time_s", 1.0, ".3f"),
+    ("steady-state window from [s]", "tracking", "window_start_s", 1.0, ".2f"),
+    ("cycles", "timing", "cycles", 1.0, "d"),
+    ("lateness p50 [us]", "timing", "lateness_p50_us", 1.0, ".0f"),
+    ("lateness p99 [us]", "timing", "lateness_p99_us", 1.0, ".0f"),
+    ("lateness max [us]", "timing", "lateness_max_us", 1.0, ".0f"),
+    ("SYNC-to-torque p99 [us]", "timing", "latency_p99_us", 1.0, ".0f"),
+    ("deadline misses", "timing", "deadline_misses", 1.0, "d"),
+    ("skipped slots", "timing", "skipped_slots", 1.0, "d"),
+    ("bus load at 1 Mbit/s [%]", "timing", "bus_load_1mbit", 100.0, ".0f"),
+    ("estimator RMS position [mm]", "estimator", "rms_position_m", 1e3, ".2f"),
+    ("estimator RMS heading [deg]", "estimator", "rms_heading_deg", 1.0, ".3f"),
+    ("NEES mean (3 dof)", "estimator", "nees_mean", 1.0, ".2f"),
+    ("NEES inside 95 % band [%]", "estimator", "nees_in_band_95", 100.0, ".0f"),
+    ("updates gated out", "estimator", "rejected", 1.0, "d"),
+    ("WARNING events", "faults", "warnings", 1.0, "d"),
+    ("ERROR events", "faults", "errors", 1.0, "d"),
+)
+
+
+def key_figures(summary: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """Return ``(label, formatted value)`` rows of the summary's key figures.
+
+    Lock-step runs show "lock-step" for the wall-clock timing figures, which are zero there.
+    """
+    wall_clock = {"lateness_p50_us", "lateness_p99_us", "lateness_max_us", "latency_p99_us"}
+    rows = []
+    for label, section, key, scale, fmt in KEY_FIGURES:
+        if section == "timing" and key in wall_clock and summary["timing"]["lockstep"]:
+            rows.append((label, "lock-step"))
+            continue
+        value = summary[section].get(key)
+        rows.append((label, "n/a" if value is None else format(
+            value if fmt == "d" else value * scale, fmt)))
+    return rows
 
 
 def format_summary_table(summary: Mapping[str, Any]) -> str:
     """Return a short fixed-width table of the summary's key figures."""
-    tr, ti, es = summary["tracking"], summary["timing"], summary["estimator"]
-
-    def f(value: Any, scale: float = 1.0, fmt: str = ".2f") -> str:
-        return "n/a" if value is None else format(value * scale, fmt)
-
+    tr, ti, es, fa = (summary["tracking"], summary["timing"], summary["estimator"],
+                      summary["faults"])
+    rejected = {f"{process} {reason}": count
+                for process, reasons in fa["rejected_frames"].items()
+                for reason, count in reasons.items()}
+    tracking = (f"RMS position {_fmt(tr['rms_position_m'], 1000)} mm, max "
+                f"{_fmt(tr['max_position_m'], 1000)} mm, RMS heading "
+                f"{_fmt(tr['rms_heading_deg'], 1, '.3f')} deg (t >= "
+                f"{tr['window_start_s']:.1f} s); settled at {_fmt(tr['settle_time_s'])} s")
+    timing = ("lock-step (no wall-clock timing)" if ti["lockstep"] else
+              f"lateness p50 {_fmt(ti['lateness_p50_us'], 1, '.0f')} / p99 "
+              f"{_fmt(ti['lateness_p99_us'], 1, '.0f')} / max "
+              f"{_fmt(ti['lateness_max_us'], 1, '.0f')} us; SYNC-to-torque p99 "
+              f"{_fmt(ti['latency_p99_us'], 1, '.0f')} us")
     rows = [
-        ("tracking", f"RMS position {f(tr['rms_position_m'], 1000)} mm, max "
-                     f"{f(tr['max_position_m'], 1000)} mm, RMS heading "
-                     f"{f(tr['rms_heading_deg'], 1, '.3f')} deg (t >= "
-                     f"{tr['window_start_s']:.1f} s); settled at {f(tr['settle_time_s'])} s"),
-        ("timing", ("lock-step (no wall-clock timing)" if ti["lockstep"] else
-                    f"lateness p50 {f(ti['lateness_p50_us'], 1, '.0f')} / p99 "
-                    f"{f(ti['lateness_p99_us'], 1, '.0f')} / max "
-                    f"{f(ti['lateness_max_us'], 1, '.0f')} us; SYNC-to-torque p99 "
-                    f"{f(ti['latency_p99_us'], 1, '.0f')} us")),
-        ("deadlines", f"{ti['deadline_misses']} misses in {ti['cycles']} cycles "
-                      f"({ti['skipped_slots']} slots skipped)"),
-        ("estimator", f"RMS position {f(es['rms_position_m'], 1000)} mm, NEES mean "
-                      f"{f(es['nees_mean'])}, {es['rejected']} fixes gated out"),
-        ("bus load", f"{f(ti['bus_load_1mbit'], 100, '.0f')} % of 1 Mbit/s, "
-                     f"{f(ti['bus_load_500k'], 100, '.0f')} % of 500 kbit/s"),
+        ("tracking", tracking),
+        ("timing", timing),
+        ("deadlines", (f"{ti['deadline_misses']} misses in {ti['cycles']} cycles "
+                       f"({ti['skipped_slots']} slots skipped)")),
+        ("estimator", (f"RMS position {_fmt(es['rms_position_m'], 1000)} mm, NEES mean "
+                       f"{_fmt(es['nees_mean'])}, {es['rejected']} updates gated out")),
+        ("bus load", (f"{_fmt(ti['bus_load_1mbit'], 100, '.0f')} % of 1 Mbit/s, "
+                      f"{_fmt(ti['bus_load_500k'], 100, '.0f')} % of 500 kbit/s")),
+        ("faults", (f"{fa['warnings']} warnings, {fa['errors']} errors; rejected frames: "
+                    + (", ".join(f"{name} {count}" for name, count in rejected.items())
+                       or "none"))),
     ]
     width = max(len(name) for name, _ in rows)
     return "\n".join(f"{name:<{width}}  {text}" for name, text in rows)
+

@@ -6,4 +6,4 @@ becomes a stub that says why, so the other subcommands keep working.
 """
 
 #: subcommand modules, in the order ``wmr-logs --help`` lists them
-COMMANDS = ("summary",)
+COMMANDS = ("summary", "report", "compare", "export", "recover")
