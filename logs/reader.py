@@ -106,7 +106,18 @@ def iter_linear_records(path: str | os.PathLike[str]) -> Iterator[McapRecord]:
         except EndOfFile:
             return
         except _READ_ERRORS as error:
+            if _torn_at_end(stream):
+                return
             raise _damaged(path, error) from None
+
+
+def _torn_at_end(stream: Any) -> bool:
+    """Whether a read error came from a record cut off by the end of the file.
+
+    mcap's readers raise ``struct.error`` (not ``EndOfFile``) when the cut falls inside some
+    records, e.g. a MessageIndex; the reader has then consumed the file to its end.
+    """
+    return bool(stream.tell() >= os.fstat(stream.fileno()).st_size)
 
 
 def _raw_messages(
@@ -128,6 +139,8 @@ def _raw_messages(
                 raise LogFileError(f'Log file "{path}" is damaged: a record is truncated'
                                    ) from None
         except _READ_ERRORS as error:
+            if not finished and _torn_at_end(stream):
+                return
             raise _damaged(path, error) from None
 
 

@@ -329,12 +329,7 @@ def _cut_offset(path: Path, where: str) -> int:
     return chunk.chunk_start_offset + chunk.chunk_length + chunk.message_index_length // 2
 
 
-@pytest.mark.parametrize("where", [
-    "chunk",
-    pytest.param("message_index", marks=pytest.mark.xfail(
-        strict=True, reason="logs.reader reports a file torn inside a MessageIndex record as "
-                            "damaged (struct.error from mcap's StreamReader)")),
-])
+@pytest.mark.parametrize("where", ["chunk", "message_index"])
 def test_recover_rewrites_a_truncated_log_as_an_indexed_one_and_keeps_the_original(
         where: str, run_folder: Path, tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
