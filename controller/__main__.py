@@ -14,7 +14,7 @@ from typing import Any
 
 from controller.estimator import PoseEKF
 from controller.laws import CONTROLLER_NAMES, make_controller
-from controller.node import ACCEPTED_FRAMES, ControllerNode
+from controller.node import ACCEPTED_FRAMES, ControllerNode, SafetyLimits
 from controller.timing import apply_realtime
 from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
 from drivers import protocol
@@ -22,7 +22,8 @@ from drivers.bus import open_bus
 from drivers.cli import (add_run_arguments, prepare_run_folder, process_usage,
                          resolve_run_options, run_main, update_run_json)
 from drivers.errors import WmrError
-from drivers.robot import load_robot
+from drivers.faults import load_faults, wrap_bus
+from drivers.robot import dataclass_from_mapping, load_robot
 from logs.writer import LogWriter
 
 
@@ -63,6 +64,12 @@ def _progress_printer(mode: str) -> Any:
     return None
 
 
+def _announce(text: str) -> None:
+    """Say which bus was chosen (``wmr-hil run`` says it once for both children)."""
+    if not os.environ.get("WMR_SUPERVISED"):
+        print(text, file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the controller for the configured duration; return the exit status."""
     options = resolve_run_options(args)
@@ -77,12 +84,21 @@ def run(args: argparse.Namespace) -> int:
     estimator = PoseEKF(description.robot, description.encoder, description.gyro,
                         description.pose_sensor, options.period_s,
                         **dict(options.tables.get("estimator", {})))
+    safety = dataclass_from_mapping(SafetyLimits, options.tables.get("safety", {}), "safety")
+    faults = load_faults(options.faults, options.tables.get("faults"))
     rt_text = apply_realtime(options.rt)
     folder = prepare_run_folder(options.out)
     accept = [protocol.FRAME_BY_NAME[n].frame_id for n in ACCEPTED_FRAMES]
     bus, choice = open_bus(args, role="controller", accept_ids=accept,
-                           announce=lambda text: print(text, file=sys.stderr))
-    print(f"controller: {rt_text}", file=sys.stderr)
+                           announce=_announce)
+    bus = wrap_bus(bus, faults, role="controller", seed=options.seed,
+                   lockstep=options.lockstep, period_s=options.period_s)
+    if options.rt:
+        print(f"controller: {rt_text}", file=sys.stderr)
+    x0, y0, th0 = trajectory.start_pose()
+    _announce(f"controller: {trajectory.name} starts at ({x0:g}, {y0:g}) m heading "
+              f"{math.degrees(th0):g} deg; start the plant with "
+              f"--start-pose={x0:g},{y0:g},{math.degrees(th0):g} to begin 0.3 m / 15 deg off it")
     signal.signal(signal.SIGTERM, _terminate)
     update_run_json(folder, {
         "nominal": {k: getattr(description.robot, k)
@@ -90,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         "controller": {"law": law.name, "trajectory": trajectory.name,
                        "rate_hz": options.rate_hz, "duration_s": options.duration_s,
                        "lockstep": options.lockstep, "seed": options.seed, "rt": rt_text,
-                       "bus": choice.to_dict(), "description": description.to_dict()},
+                       "bus": choice.to_dict(), "description": description.to_dict(),
+                       "faults": faults.to_dict()},
     })
     metadata = {"controller": {"law": law.name, "trajectory": trajectory.name,
                                "rate_hz": str(options.rate_hz),
@@ -99,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     with LogWriter(folder / "controller.mcap", metadata=metadata) as log:
         node = ControllerNode(bus, log, description, trajectory, law, estimator,
                               period_s=options.period_s, cycles=options.cycles,
-                              lockstep=options.lockstep,
+                              lockstep=options.lockstep, safety=safety,
                               progress=_progress_printer(args.progress))
         if options.log_frames:
             from logs.frames import FrameLogger
@@ -118,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
             first = node.stats.first_sync_wall
             update_run_json(folder, {"controller_stats": {
                 **node.stats.to_dict(),
+                "rejected_frames": dict(node.decoder.rejected),
                 "launch_to_first_sync_s": (first - launch) if first else None,
                 "estimator_rejected": dict(estimator.rejected),
                 "frames_sent": bus.sent, "frames_received": bus.received,

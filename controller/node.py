@@ -21,7 +21,6 @@ from __future__ import annotations
 import gc
 import math
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,7 +32,7 @@ from controller.timing import DeadlineClock
 from controller.trajectories import Reference, Trajectory
 from drivers import protocol
 from drivers.bus import NodeBus
-from drivers.errors import DriverFaultError, WatchdogError
+from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.protocol import EstopReason, NmtCommand, NodeId, NodeState
 from drivers.robot import RobotDescription
 from logs.schemas import frame_transform, line_strip_scene, pose_in_frame
@@ -55,9 +54,10 @@ FOXGLOVE_EVERY = 10
 
 @dataclass
 class SafetyLimits:
-    """Watchdog settings of the controller (issue "Reliability")."""
+    """Watchdog settings of the controller; the ``[safety]`` table of a config file."""
 
-    #: encoder frames missing for this long trips the sensor watchdog [s]
+    #: encoder frames missing for this long (and at least 3 periods) trip the sensor
+    #: watchdog [s]
     sensor_timeout_s: float = 0.1
     #: no plant heartbeat for this long is a lost plant [s] (real time)
     heartbeat_timeout_s: float = 0.5
@@ -67,6 +67,14 @@ class SafetyLimits:
     lockstep_sensor_timeout_s: float = 2.0
     #: real time: wait for sensor frames until this fraction of the period after SYNC
     sensor_deadline_fraction: float = 0.6
+
+    def _validate(self) -> None:
+        for name in ("sensor_timeout_s", "heartbeat_timeout_s", "handshake_timeout_s",
+                     "lockstep_sensor_timeout_s"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"safety.{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 < self.sensor_deadline_fraction < 1.0:
+            raise ConfigError("safety.sensor_deadline_fraction must be in (0, 1)")
 
 
 @dataclass
@@ -93,7 +101,6 @@ class RunStats:
     duplicate_frames: int = 0
     first_sync_wall: float | None = None
     exit_reason: str = "completed"
-    rejected: Counter[str] = field(default_factory=Counter)
 
     def to_dict(self) -> dict[str, Any]:
         """Return the counts for run.json."""
@@ -101,8 +108,7 @@ class RunStats:
                 "deadline_misses": self.deadline_misses,
                 "missing_sensor_cycles": self.missing_sensor_cycles,
                 "stale_frames": self.stale_frames, "duplicate_frames": self.duplicate_frames,
-                "first_sync_wall": self.first_sync_wall, "exit_reason": self.exit_reason,
-                "rejected_frames": dict(self.rejected)}
+                "first_sync_wall": self.first_sync_wall, "exit_reason": self.exit_reason}
 
 
 class ControllerNode:
@@ -182,7 +188,6 @@ class ControllerNode:
         decoded = self.decoder.decode(msg)
         if decoded is None:
             reason, frame_id, text = self.decoder.last_rejection
-            self.stats.rejected[reason] += 1
             self.log.write(self._ch["reject"], self.log_time_ns(), {
                 "t": self.seq * self.period_s, "reason": reason, "frame_id": frame_id,
                 "text": text, "count": self.decoder.rejected[reason]})
@@ -363,7 +368,6 @@ class ControllerNode:
                     gc.collect(0)
             k = nxt
         self.safe_stop("run completed")
-        self.stats.rejected.update(self.decoder.rejected)
         return self.stats
 
     def _await_sensors(self, k: int, t_sync: float) -> tuple[CycleSensors, float]:
@@ -418,7 +422,7 @@ class ControllerNode:
         if sensors.enc[0] is None or sensors.enc[1] is None:
             self.stats.missing_sensor_cycles += 1
             silent_s = (k - self._last_enc_seq) * self.period_s
-            if silent_s >= self.safety.sensor_timeout_s:
+            if silent_s >= max(self.safety.sensor_timeout_s, 3 * self.period_s):
                 self.safe_stop("sensor watchdog", estop=EstopReason.SENSOR_WATCHDOG)
                 raise WatchdogError(f"sensor watchdog: no encoder frames for {silent_s:.3f} s "
                                     f"(cycles {self._last_enc_seq + 1}..{k})")

@@ -165,7 +165,8 @@ class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
-            sock.bind(("", self.port))
+            # bound to the group, not to every address: unicast to this port is never ours
+            sock.bind((self.group, self.port))
             request = socket.inet_aton(self.group) + loopback
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, request)
         except OSError:

@@ -27,7 +27,8 @@ from drivers.errors import ConfigError, WmrError, exit_status
 from drivers.robot import read_toml
 
 #: Tables a config file may hold, and who reads them
-CONFIG_TABLES = ("run", "scenario", "controller", "trajectory", "estimator", "faults")
+CONFIG_TABLES = ("run", "scenario", "controller", "trajectory", "estimator", "safety",
+                 "faults")
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class RunOptions:
     out: str | None = None
     log_frames: bool = False
     rt: bool = False
+    faults: str | None = None
     #: the other tables of the config file, by name
     tables: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
@@ -77,6 +79,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                        help="record every CAN frame sent and received in the MCAP log")
     group.add_argument("--rt", action="store_true", default=None,
                        help="ask for SCHED_FIFO, CPU affinity and GC control")
+    group.add_argument("--faults", metavar="SPEC",
+                       help="fault injection, e.g. 'drop=0.05,duplicate=0.01' (see "
+                            "docs/faults.md; also the [faults] table of --config)")
 
 
 def resolve_run_options(args: argparse.Namespace) -> RunOptions:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -10,6 +11,7 @@ from typing import Any
 
 from drivers import protocol
 from drivers.bus import open_bus
+from drivers.faults import load_faults, wrap_bus
 from drivers.cli import (add_run_arguments, prepare_run_folder, process_usage,
                          resolve_run_options, run_main, update_run_json)
 from drivers.robot import load_robot
@@ -42,6 +44,12 @@ def _terminate(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def _announce(text: str) -> None:
+    """Say which bus was chosen (``wmr-hil run`` says it once for both children)."""
+    if not os.environ.get("WMR_SUPERVISED"):
+        print(text, file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the plant emulator until interrupted; return the exit status."""
     options = resolve_run_options(args)
@@ -53,17 +61,21 @@ def run(args: argparse.Namespace) -> int:
     else:
         start = initial_pose_from_text(args.start_pose)
         state = initial_state(start, DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
+    faults = load_faults(options.faults, options.tables.get("faults"))
     folder = prepare_run_folder(options.out)
-    plant = Plant(scenario, state, options.period_s, options.seed)
+    plant = Plant(scenario, state, options.period_s, options.seed, faults=faults.devices)
     accept = [protocol.FRAME_BY_NAME[name].frame_id for name in ACCEPTED_FRAMES]
     bus, choice = open_bus(args, role="plant", accept_ids=accept,
-                           announce=lambda text: print(text, file=sys.stderr))
+                           announce=_announce)
+    bus = wrap_bus(bus, faults, role="plant", seed=options.seed, lockstep=options.lockstep,
+                   period_s=options.period_s)
     signal.signal(signal.SIGTERM, _terminate)
     update_run_json(folder, {
         "robot": plant.true_parameters(),
         "plant": {"scenario": scenario.name, "seed": options.seed, "rate_hz": options.rate_hz,
                   "lockstep": options.lockstep, "substeps": scenario.substeps,
                   "initial_state": state, "bus": choice.to_dict(),
+                  "faults": faults.to_dict(),
                   "truth": scenario.truth.to_dict()},
     })
     metadata = {"plant": {"scenario": scenario.name, "seed": str(options.seed),

@@ -28,6 +28,8 @@ from plant_emulator.plant import Plant
 ACCEPTED_FRAMES = ("NMT", "ESTOP", "SYNC", "TORQUE_L", "TORQUE_R", "HEARTBEAT_CONTROLLER")
 #: heartbeat period of every emulated node [s]
 HEARTBEAT_S = 0.1
+#: real time: integrate up to "now" this long before each expected SYNC [s]
+PREPARE_S = 150e-6
 #: /pose/truth is written every this many cycles (Foxglove message; /plant/truth has all)
 POSE_EVERY = 10
 
@@ -186,7 +188,12 @@ class PlantNode:
     # -- main loop ---------------------------------------------------------------------
 
     def serve(self, stop_after_s: float | None = None) -> None:
-        """Serve until interrupted (KeyboardInterrupt/SystemExit) or ``stop_after_s`` of plant time."""
+        """Serve until interrupted (KeyboardInterrupt/SystemExit) or ``stop_after_s`` of plant time.
+
+        Real time: shortly before each expected SYNC the truth is integrated up to "now", so
+        that a SYNC finds at most one substep left to do; logging is serviced only in the
+        time left before that point.
+        """
         while True:
             now = time.perf_counter()
             if not self.lockstep or not self.started:
@@ -194,14 +201,31 @@ class PlantNode:
                     self._catch_up(now)
                     self.send_heartbeats()
                     self.next_heartbeat = now + HEARTBEAT_S
-            frames = self.bus.recv_all(0.01 if not self.lockstep else 0.05)
+            timeout = 0.05 if self.lockstep else 0.01
+            prepare_at = None
+            if self.started and not self.lockstep:
+                prepare_at = (self.t0_wall + (self.last_seq + 1) * self.period_s
+                              - PREPARE_S)
+                if now < prepare_at:
+                    timeout = min(timeout, prepare_at - now)
+            frames = self.bus.recv_all(timeout)
             now = time.perf_counter()
             self._catch_up(now)
             for msg in frames:
                 self.handle(msg)
-            if not self.lockstep and self.started:
+            if self.lockstep:
+                self.log.service(0.0005)
+                if stop_after_s is not None and self.plant.t >= stop_after_s:
+                    return
+                continue
+            if self.started:
                 self._log_events(self.log_time_ns(), self.last_seq)
-            self.log.service(0.0005)
+                prepare_at = self.t0_wall + (self.last_seq + 1) * self.period_s - PREPARE_S
+                budget = prepare_at - time.perf_counter() - 50e-6
+                if budget > 0.0:
+                    self.log.service(budget)
+            else:
+                self.log.service(0.0005)
             if stop_after_s is not None and self.plant.t >= stop_after_s:
                 return
 

@@ -134,3 +134,22 @@ def test_bad_input_gets_one_line_and_status_2(tmp_path: Path, argv: list[str], t
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and text in lines[0], result.stderr
     assert not (tmp_path / "x").exists(), "a refused run must not leave a half-written folder"
+
+
+@pytest.mark.parametrize("scenario", ["ideal", "default", "mismatch", "payload"])
+def test_every_scenario_runs_in_lockstep(tmp_path: Path, bus_port: int, scenario: str) -> None:
+    result = lockstep_run(tmp_path / scenario, bus_port, "--scenario", scenario)
+    assert result.returncode == 0, result.stderr
+    run = json.loads((tmp_path / scenario / "run.json").read_text())
+    assert run["plant"]["scenario"] == scenario
+    scale = 1.3 if scenario == "mismatch" else 1.0
+    assert run["robot"]["m_c"] == pytest.approx(run["nominal"]["m_c"] * scale)
+
+
+@pytest.mark.parametrize("scenario", ["ideal", "payload"])
+def test_scenarios_run_in_real_time(tmp_path: Path, bus_port: int, scenario: str) -> None:
+    result = wmr_hil("run", "--duration", "3", "--scenario", scenario, "--bus-kwargs",
+                     f"port={bus_port}", "--out", str(tmp_path / scenario))
+    assert result.returncode == 0, result.stderr
+    truth = read_topic_table(tmp_path / scenario / "plant.mcap", "/plant/truth")
+    assert truth["seq"].size > 2000  # real time may skip slots; most cycles are there

@@ -22,12 +22,13 @@ from pathlib import Path
 from typing import IO, Any
 
 from controller.laws import CONTROLLER_NAMES
+from controller.node import SafetyLimits
 from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
 from drivers.bus import resolve_bus
 from drivers.cli import (add_run_arguments, prepare_run_folder, resolve_run_options, run_main,
                          update_run_json)
 from drivers.errors import DriverFaultError
-from drivers.robot import load_robot
+from drivers.robot import dataclass_from_mapping, load_robot
 from logs.summary import format_summary_table, summarize_run
 
 #: how long a child gets to finish after SIGINT/SIGTERM before it is killed [s]
@@ -130,6 +131,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
                                  duration_s=options.duration_s,
                                  options=options.tables.get("trajectory"))
     check_feasible(trajectory, description.robot, description.drives, options.duration_s)
+    dataclass_from_mapping(SafetyLimits, options.tables.get("safety", {}), "safety")
     choice = resolve_bus(args)
     bus_kwargs = dict(getattr(args, "bus_kwargs", {}) or {})
     if choice.interface == "udp_multicast" and "port" not in bus_kwargs:
@@ -150,12 +152,14 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if args.controller:
         ctrl_cmd += ["--controller", args.controller]
     launch = time.time()
-    env = {**os.environ, "WMR_LAUNCH_TIME": repr(launch)}
+    env = {**os.environ, "WMR_LAUNCH_TIME": repr(launch), "WMR_SUPERVISED": "1"}
     update_run_json(folder, {"run": {"command": ["wmr-hil", *argv], "launched_unix": launch,
                                      "plant_argv": plant_cmd[1:], "controller_argv":
                                      ctrl_cmd[1:], "bus": choice.to_dict()}})
     live = sys.stderr.isatty()
-    print(f"wmr-hil: run folder {folder}", file=sys.stderr)
+    port = f" port {bus_kwargs['port']}" if "port" in bus_kwargs else ""
+    print(f"wmr-hil: bus {choice.interface} {choice.channel or ''}{port} ({choice.reason}); "
+          f"run folder {folder}", file=sys.stderr)
     plant = subprocess.Popen(plant_cmd, env=env, start_new_session=True)
     ctrl = subprocess.Popen(ctrl_cmd, env=env, stdout=subprocess.PIPE,
                             start_new_session=True)

@@ -21,7 +21,7 @@ from tests.vcan.harness import CACHE_DIR, REPO_ROOT
 
 GUEST_TESTS_DIR = Path(__file__).resolve().parent / "guest"
 #: Seconds for booting the guest and running every guest test under software emulation.
-GUEST_SUITE_TIMEOUT_S = 480
+GUEST_SUITE_TIMEOUT_S = 780
 
 
 def _guest_test_names() -> list[str]:
@@ -92,11 +92,13 @@ def guest_outcomes(guest: Guest) -> dict[str, GuestOutcome]:
 
 
 @pytest.mark.vcan
+@pytest.mark.timeout(GUEST_SUITE_TIMEOUT_S + 60)  # the first test boots the guest
 def test_guest_ran_exactly_the_guest_tests(guest_outcomes: dict[str, GuestOutcome]) -> None:
     assert sorted(guest_outcomes) == sorted(_guest_test_names())
 
 
 @pytest.mark.vcan
+@pytest.mark.timeout(GUEST_SUITE_TIMEOUT_S + 60)
 @pytest.mark.parametrize("name", _guest_test_names())
 def test_socketcan_check_passes_in_guest(
     guest_outcomes: dict[str, GuestOutcome], name: str
