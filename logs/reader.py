@@ -270,13 +270,31 @@ def read_topic_table(path: str | os.PathLike[str], topic: str) -> dict[str, np.n
         As :func:`read_messages`, and if the file has no message on a topic that is not
         in the log contract.
     """
-    rows: list[dict[str, Any]] = []
-    log_times: list[int] = []
-    for _, log_time, message in read_messages(path, [topic]):
+    return read_topic_tables(path, [topic])[topic]
+
+
+def read_topic_tables(path: str | os.PathLike[str], topics: Iterable[str]
+                      ) -> dict[str, dict[str, np.ndarray]]:
+    """Return several topics as :func:`read_topic_table` does, in one pass over the file.
+
+    Raises
+    ------
+    LogFileError
+        As :func:`read_topic_table`.
+    """
+    wanted = list(dict.fromkeys(topics))
+    rows: dict[str, list[dict[str, Any]]] = {topic: [] for topic in wanted}
+    log_times: dict[str, list[int]] = {topic: [] for topic in wanted}
+    for topic, log_time, message in read_messages(path, wanted):
         row: dict[str, Any] = {}
         _flatten(message, "", row)
-        rows.append(row)
-        log_times.append(log_time)
+        rows[topic].append(row)
+        log_times[topic].append(log_time)
+    return {topic: _table(path, topic, rows[topic], log_times[topic]) for topic in wanted}
+
+
+def _table(path: str | os.PathLike[str], topic: str, rows: list[dict[str, Any]],
+           log_times: list[int]) -> dict[str, np.ndarray]:
     if not rows:
         if topic not in TOPICS:
             raise LogFileError(f'Log file "{path}" has no messages on topic "{topic}"')

@@ -1,0 +1,133 @@
+"""Tracking benchmark: every controller on the same lock-step runs (issue "Hierarchical").
+
+Runs ``wmr-hil run --lockstep`` for every trajectory × scenario × controller (default:
+circle, figure-eight, line × ideal, default, mismatch, payload × hierarchical,
+hierarchical-paper, kanayama-pi, backstepping), 60 s each from the default start 0.3 m /
+15° off the reference, two runs at a time, and computes from the logs: RMS and max position
+error of the axle midpoint and RMS heading error after the settling window (20 s; 30 s for
+``payload``, whose 10 kg arrive at 20 s), the time to enter and stay within 5 cm, the control
+effort ∫(τ1² + τ2²) dt of the applied torques, and the share of saturated cycles. The
+markdown table goes to stdout and ``docs/benchmarks/tracking.md``.
+
+    python -m benchmarks.tracking            # full table (about 30 min on 2 cores)
+    python -m benchmarks.tracking --duration 20 --trajectories circle --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import itertools
+import math
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from logs.reader import read_topic_table
+from logs.summary import summarize_run
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "tracking.md"
+TRAJECTORIES = ("circle", "figure-eight", "line")
+SCENARIOS = ("ideal", "default", "mismatch", "payload")
+CONTROLLERS = ("hierarchical", "hierarchical-paper", "kanayama-pi", "backstepping")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def window_for(scenario: str, duration: float) -> float:
+    """Start of the steady-state window [s] for ``scenario``."""
+    start = 30.0 if scenario == "payload" else 20.0
+    return min(start, duration / 2.0)
+
+
+def run_case(trajectory: str, scenario: str, controller: str, duration: float,
+             seed: int, root: Path) -> dict[str, Any]:
+    """Run one lock-step case and return its metrics."""
+    out = root / f"{trajectory}-{scenario}-{controller}"
+    cmd = [sys.executable, "-m", "wmr_hil", "run", "--lockstep", "--duration", str(duration),
+           "--trajectory", trajectory, "--scenario", scenario, "--controller", controller,
+           "--seed", str(seed), "--bus-kwargs", f"port={_free_port()}", "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    row: dict[str, Any] = {"trajectory": trajectory, "scenario": scenario,
+                           "controller": controller, "status": result.returncode}
+    if result.returncode != 0:
+        row["error"] = result.stderr.strip().splitlines()[-1] if result.stderr else "?"
+        return row
+    window = window_for(scenario, duration)
+    summary = summarize_run(out, window_start_s=window)
+    truth = read_topic_table(out / "plant.mcap", "/plant/truth")
+    command = read_topic_table(out / "controller.mcap", "/control/command")
+    dt = float(np.median(np.diff(truth["t"])))
+    effort = float(np.sum(truth["tau1"] ** 2 + truth["tau2"] ** 2) * dt)
+    row.update(summary["tracking"])
+    row["effort_N2m2s"] = effort
+    row["saturated_share"] = float(np.mean(command["saturated"]))
+    return row
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """Return the markdown table of the benchmark rows."""
+    head = ("| trajectory | scenario | controller | RMS pos [mm] | max pos [mm] | RMS heading "
+            "[deg] | settle ≤ 5 cm [s] | ∫τ² [N²m²s] | saturated |")
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+
+    def num(value: Any, scale: float = 1.0, fmt: str = ".2f") -> str:
+        if value is None or (isinstance(value, float) and not math.isfinite(value)):
+            return "—"
+        return format(value * scale, fmt)
+
+    for r in rows:
+        if r["status"] != 0:
+            lines.append(f"| {r['trajectory']} | {r['scenario']} | {r['controller']} | "
+                         f"failed: {r.get('error', '')} | | | | | |")
+            continue
+        lines.append(
+            f"| {r['trajectory']} | {r['scenario']} | {r['controller']} | "
+            f"{num(r['rms_position_m'], 1000)} | {num(r['max_position_m'], 1000)} | "
+            f"{num(r['rms_heading_deg'], 1, '.3f')} | {num(r['settle_time_s'], 1, '.1f')} | "
+            f"{num(r['effort_N2m2s'], 1, '.0f')} | {num(r['saturated_share'], 100, '.1f')} % |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    """Run the benchmark and print (and with --write, store) the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--trajectories", nargs="+", default=list(TRAJECTORIES))
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=2, help="runs at a time (2 cores: 2)")
+    parser.add_argument("--write", action="store_true", help=f"also write {DOCS}")
+    args = parser.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="wmr-tracking-"))
+    cases = list(itertools.product(args.trajectories, args.scenarios, args.controllers))
+    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+        futures = [pool.submit(run_case, *case, args.duration, args.seed, root)
+                   for case in cases]
+        rows = []
+        for i, future in enumerate(futures):
+            rows.append(future.result())
+            print(f"  {i + 1}/{len(cases)} done", file=sys.stderr)
+    table = format_table(rows)
+    text = (f"Lock-step, {args.duration:.0f} s runs from 0.3 m / 15° off the reference, seed "
+            f"{args.seed}, EKF in the loop; steady-state window from 20 s (payload: 30 s). "
+            f"`python -m benchmarks.tracking --duration {args.duration:.0f}`; run folders in "
+            f"{root}.\n\n{table}\n")
+    print(text)
+    if args.write:
+        DOCS.parent.mkdir(parents=True, exist_ok=True)
+        DOCS.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
