@@ -61,32 +61,23 @@ def _free_udp_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _child_args(args: argparse.Namespace, argv: Sequence[str], folder: Path,
-                bus_kwargs: dict[str, Any]) -> list[str]:
-    """The flags both children get: everything given, plus the run folder and bus port."""
+#: run flags passed on to both children as given: (namespace attribute, flag)
+_VALUE_FLAGS = (("interface", "--interface"), ("channel", "--channel"),
+                ("bitrate", "--bitrate"), ("config", "--config"), ("robot", "--robot"),
+                ("duration", "--duration"), ("rate", "--rate"), ("seed", "--seed"),
+                ("faults", "--faults"))
+_SWITCHES = (("lockstep", "--lockstep"), ("log_frames", "--log-frames"), ("rt", "--rt"))
+
+
+def _child_args(args: argparse.Namespace, folder: Path, bus_kwargs: dict[str, Any]
+                ) -> list[str]:
+    """The flags both children get: the bus and run flags given, the run folder, the port."""
     out: list[str] = []
-    skip = {"run"}
-    items = list(argv)
-    i = 0
-    while i < len(items):
-        item = items[i]
-        if item in skip:
-            i += 1
-            continue
-        if item in ("--out", "--initial-pose", "--trajectory", "--controller", "--scenario"):
-            i += 2
-            continue
-        if item.startswith(("--out=", "--initial-pose=", "--trajectory=", "--controller=",
-                            "--scenario=")):
-            i += 1
-            continue
-        if item == "--bus-kwargs":
-            i += 1
-            while i < len(items) and not items[i].startswith("-"):
-                i += 1
-            continue
-        out.append(item)
-        i += 1
+    for attribute, flag in _VALUE_FLAGS:
+        value = getattr(args, attribute, None)
+        if value is not None:
+            out.append(f"{flag}={value}")
+    out += [flag for attribute, flag in _SWITCHES if getattr(args, attribute, None)]
     out += ["--out", str(folder)]
     if bus_kwargs:
         out += ["--bus-kwargs", *(f"{k}={v}" for k, v in sorted(bus_kwargs.items()))]
@@ -137,7 +128,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if choice.interface == "udp_multicast" and "port" not in bus_kwargs:
         bus_kwargs["port"] = _free_udp_port()
     folder = prepare_run_folder(options.out)
-    common = _child_args(args, argv, folder, bus_kwargs)
+    common = _child_args(args, folder, bus_kwargs)
     x, y, theta = trajectory.start_pose()
     plant_cmd = [sys.executable, "-m", "plant_emulator", *common]
     if args.scenario:
