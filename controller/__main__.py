@@ -140,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
                 "estimator_rejected": dict(estimator.rejected),
                 "frames_sent": bus.sent, "frames_received": bus.received,
                 "echoes_dropped": bus.echoes, "ended_wall": time.time(),
+                "faults_injected": dict(getattr(bus, "injected", {})),
                 "process": process_usage()}})
             bus.shutdown()
             if args.progress == "auto" and sys.stderr.isatty():

@@ -26,6 +26,11 @@ Motion model over one odometry interval ``dt`` with wheel-angle increments ``(dp
 
 Measurements: gyro ``h(x) = omega + b_g`` [rad/s]; pose fix ``h(x) = (x, y, theta)`` with the
 heading residual wrapped to (-pi, pi].
+
+A control cycle is split in two so that the torque never waits for a delayed fix:
+:meth:`PoseEKF.step` (prediction and gyro update, before the torque is computed) and
+:meth:`PoseEKF.apply_fixes` (delayed fixes at their sample cycle, then re-propagation to the
+current cycle from the stored inputs, in the loop's slack after the torque is sent).
 """
 
 # pylint: disable=invalid-name
@@ -50,7 +55,8 @@ from drivers.robot import EncoderSpec, GyroSpec, PoseSensorSpec, RobotParams
 SLIP_VARIANCE_PER_RAD = 4.0e-5
 #: Unmodelled wheel motion while standing (pushes, backlash) [rad²/s per wheel].
 UNMODELLED_VARIANCE_PER_S = 1.0e-8
-#: Consecutive gated-out pose fixes after which the next fix resets the pose.
+#: Consecutive gated-out pose fixes after which the next fix resets the pose, provided that
+#: these fixes agree with each other (a robot moved by hand, not a multipath burst).
 POSE_RESET_AFTER = 5
 #: Variance of omega [(rad/s)²] before the first odometry interval (any large value).
 _OMEGA_INITIAL_VARIANCE = 1.0
@@ -143,6 +149,67 @@ def pose_residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
     return y
 
 
+def update_gyro_joseph(
+    x: Sequence[float], P: Sequence[float], z: float, R: float
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Return the posterior ``(x, P)`` of one gyro measurement, in plain floats.
+
+    The same update as :meth:`filterpy.kalman.ExtendedKalmanFilter.update` with
+    ``H = [0, 0, 0, 1, 1]`` (``h(x) = omega + b_g``), written out for a scalar measurement:
+    with ``h = P Hᵀ`` (5,), ``S = H P Hᵀ + R`` and ``K = h / S``, the Joseph form
+    ``(I - K H) P (I - K H)ᵀ + K R Kᵀ`` expands to ``P - K hᵀ - h Kᵀ + S K Kᵀ``. It re-runs
+    accepted gyro measurements during re-propagation, where numpy's per-call overhead on
+    5 x 5 arrays would dominate.
+
+    Parameters
+    ----------
+    x : sequence of 5 float
+        Prior state (x [m], y [m], theta [rad], omega [rad/s], b_g [rad/s]).
+    P : sequence of 25 float
+        Prior covariance, row-major 5 x 5, symmetric.
+    z : float
+        Gyro measurement [rad/s].
+    R : float
+        Its variance [(rad/s)²].
+
+    Returns
+    -------
+    x, P : tuple of 5 float, tuple of 25 float
+        Posterior state and covariance (row-major, exactly symmetric).
+    """
+    (P00, P01, P02, P03, P04, _, P11, P12, P13, P14, _, _, P22, P23, P24,
+     _, _, _, P33, P34, _, _, _, _, P44) = P  # symmetric: the upper triangle
+    h0, h1, h2, h3, h4 = P03 + P04, P13 + P14, P23 + P24, P33 + P34, P34 + P44  # P Hᵀ
+    S = h3 + h4 + R
+    K0, K1, K2, K3, K4 = h0 / S, h1 / S, h2 / S, h3 / S, h4 / S
+    SK0, SK1, SK2, SK3, SK4 = S * K0, S * K1, S * K2, S * K3, S * K4
+    y = z - (x[3] + x[4])
+    x_post = (x[0] + K0 * y, x[1] + K1 * y, x[2] + K2 * y, x[3] + K3 * y, x[4] + K4 * y)
+    n00 = P00 - K0 * h0 - h0 * K0 + SK0 * K0
+    n01 = P01 - K0 * h1 - h0 * K1 + SK0 * K1
+    n02 = P02 - K0 * h2 - h0 * K2 + SK0 * K2
+    n03 = P03 - K0 * h3 - h0 * K3 + SK0 * K3
+    n04 = P04 - K0 * h4 - h0 * K4 + SK0 * K4
+    n11 = P11 - K1 * h1 - h1 * K1 + SK1 * K1
+    n12 = P12 - K1 * h2 - h1 * K2 + SK1 * K2
+    n13 = P13 - K1 * h3 - h1 * K3 + SK1 * K3
+    n14 = P14 - K1 * h4 - h1 * K4 + SK1 * K4
+    n22 = P22 - K2 * h2 - h2 * K2 + SK2 * K2
+    n23 = P23 - K2 * h3 - h2 * K3 + SK2 * K3
+    n24 = P24 - K2 * h4 - h2 * K4 + SK2 * K4
+    n33 = P33 - K3 * h3 - h3 * K3 + SK3 * K3
+    n34 = P34 - K3 * h4 - h3 * K4 + SK3 * K4
+    n44 = P44 - K4 * h4 - h4 * K4 + SK4 * K4
+    P_post = (
+        n00, n01, n02, n03, n04,
+        n01, n11, n12, n13, n14,
+        n02, n12, n22, n23, n24,
+        n03, n13, n23, n33, n34,
+        n04, n14, n24, n34, n44,
+    )  # fmt: skip
+    return x_post, P_post
+
+
 def _h_gyro_jacobian(x: np.ndarray) -> np.ndarray:
     return _H_GYRO
 
@@ -178,9 +245,10 @@ class _Cycle:
         self.gyro = gyro
         #: pose fixes applied at this cycle, as (fix, reset) pairs, replayed on re-propagation
         self.fixes: list[tuple[PoseFix, bool]] = []
-        #: posterior state and covariance after this cycle, None before initialisation
-        self.x: np.ndarray | None = None
-        self.P: np.ndarray | None = None
+        #: posterior state (5 floats) and covariance (25 floats, row-major 5 x 5) after this
+        #: cycle, None before initialisation; plain floats, cheap to replay and to store
+        self.x: tuple[float, ...] | None = None
+        self.P: tuple[float, ...] | None = None
 
 
 class PoseEKF:
@@ -189,7 +257,17 @@ class PoseEKF:
     Built on :class:`filterpy.kalman.ExtendedKalmanFilter` (attribute :attr:`kf`), whose
     ``x``, ``P``, ``F``, ``Q``, ``R``, ``H``, ``K``, ``y``, ``S`` keep their meaning: the
     prediction is computed here in floats (it is linear in the noise of the wheel increments),
-    every measurement update is filterpy's Joseph-form ``update``.
+    every live measurement update is filterpy's Joseph-form ``update``. Re-propagation after
+    a delayed fix replays the stored predictions and accepted gyro measurements in floats
+    (:func:`update_gyro_joseph`, the same Joseph form), without numpy.
+
+    One control cycle, split so that the torque does not wait for a fix::
+
+        estimate = ekf.step(seq, wheel_angles, gyro_rate)    # before the torque
+        ...                                                  # compute and send the torque
+        estimate = ekf.apply_fixes(fixes)                    # in the slack: post-fix state
+
+    ``step(seq, wheel_angles, gyro_rate, fixes)`` does both at once.
 
     Parameters
     ----------
@@ -210,28 +288,34 @@ class PoseEKF:
         Cycles kept in the ring buffer: the oldest pose fix that can still be applied.
     q_scale : float
         Factor on every process-noise term (1 = the derived model; for tuning studies).
+    slip_variance_per_rad : float
+        Random wheel slip, variance of the rolling angle per wheel angle turned [rad²/rad]
+        (default :data:`SLIP_VARIANCE_PER_RAD`, rubber on a hard floor); 0 for a plant
+        without slip, such as the plant emulator.
 
     Attributes
     ----------
     kf : filterpy.kalman.ExtendedKalmanFilter
-        The filter, for inspection (read-only: its arrays are shared with the ring buffer):
-        ``kf.x`` numpy.array(5,), ``kf.P`` numpy.array(5, 5), ``kf.F``, ``kf.Q`` of the last
-        prediction, ``kf.y``, ``kf.S``, ``kf.K`` of the last update. After a delayed fix they
-        belong to the last re-propagated cycle, which is the current one.
+        The filter, for inspection (writing to it does not change the filter): ``kf.x``
+        numpy.array(5,) and ``kf.P`` numpy.array(5, 5) of the current cycle, ``kf.F``,
+        ``kf.Q``, ``kf.x_prior``, ``kf.P_prior`` of the last live prediction (in
+        :meth:`step`), ``kf.y``, ``kf.S``, ``kf.K`` of the last filterpy update (the live gyro
+        update or a pose fix; re-propagation does not touch them).
     rejected : collections.Counter[str]
         Rejections per reason: ``"pose"``, ``"gyro"`` (gated out), ``"pose_stale"`` (sampled
         before the ring buffer), ``"pose_future"`` (sampled after this cycle),
         ``"pose_quality"`` (quality 0), ``"gyro_saturated"`` (reading at the range limit).
     resets : int
-        Pose resets after :data:`POSE_RESET_AFTER` consecutive gated-out fixes.
+        Pose resets after more than :data:`POSE_RESET_AFTER` consecutive gated-out fixes
+        whose innovations agree with each other.
     gate : dict[str, float]
         Chi-square NIS thresholds per sensor.
 
     Raises
     ------
     ValueError
-        On a non-positive period, a gate probability outside (0, 1), a history below 1 or a
-        non-positive ``q_scale``.
+        On a non-positive period, a gate probability outside (0, 1), a history below 1, a
+        non-positive ``q_scale`` or a negative ``slip_variance_per_rad``.
     """
 
     def __init__(
@@ -245,6 +329,7 @@ class PoseEKF:
         gate_probability: float = 0.999,
         history: int = 200,
         q_scale: float = 1.0,
+        slip_variance_per_rad: float = SLIP_VARIANCE_PER_RAD,
     ) -> None:
         if not period_s > 0.0:
             raise ValueError(f'Expected "period_s" greater than 0, but got {period_s}')
@@ -256,17 +341,21 @@ class PoseEKF:
             raise ValueError(f'Expected "history" of at least 1 cycle, but got {history}')
         if not q_scale > 0.0:
             raise ValueError(f'Expected "q_scale" greater than 0, but got {q_scale}')
+        if not slip_variance_per_rad >= 0.0:
+            raise ValueError('Expected "slip_variance_per_rad" greater than or equal to 0, '
+                             f"but got {slip_variance_per_rad}")
         self.period_s = period_s
         self._r = nominal.r
         self._k = nominal.r / (2.0 * nominal.b)  # yaw per differential wheel angle [1]
         # wheel increment = difference of two quantised readings: 2 * q²/12 [rad²]
         self._var_quantisation = q_scale * 2.0 * encoder.rad_per_count**2 / 12.0
-        self._slip = q_scale * SLIP_VARIANCE_PER_RAD
+        self._slip = q_scale * slip_variance_per_rad
         self._unmodelled = q_scale * UNMODELLED_VARIANCE_PER_S
         self._var_bias_per_s = q_scale * gyro.bias_random_walk**2
         self._gyro_limit = gyro.range_rad_s - 0.5 * gyro.resolution
         var_gyro = gyro.noise_density**2 / period_s + gyro.resolution**2 / 12.0
-        self._R_gyro = np.array([[max(var_gyro, _MIN_STD**2)]])
+        self._R_gyro_var = max(var_gyro, _MIN_STD**2)
+        self._R_gyro = np.array([[self._R_gyro_var]])
         var_xy = max(pose.sigma_xy_m, _MIN_STD) ** 2
         self._R_pose = np.diag([var_xy, var_xy, max(pose.sigma_theta_rad, _MIN_STD) ** 2])
         self._var_bias_initial = gyro.bias_initial**2
@@ -285,8 +374,13 @@ class PoseEKF:
         self._last_wheel: tuple[float, float] | None = None
         self._last_wheel_seq = 0
         self._last_gyro: tuple[int, float] | None = None
-        self._pose_rejections_in_row = 0
+        # innovations of the consecutive gated-out fixes, newest last
+        self._gated_in_row: collections.deque[np.ndarray] = collections.deque(
+            maxlen=POSE_RESET_AFTER + 1)
+        # information matrix of the difference of two fix innovations: (2 R_pose)⁻¹
+        self._agree_information = np.linalg.inv(2.0 * self._R_pose)
         self._v = 0.0
+        self._predict_only = True  # of the last step
         self._wheel_speeds = (0.0, 0.0)  # |wheel rates| of the last interval [rad/s]
 
     def __repr__(self) -> str:
@@ -316,13 +410,14 @@ class PoseEKF:
         gyro_rate : float or None
             Yaw rate reading [rad/s] sampled at this cycle; None when missing or flagged bad.
         fixes : sequence of PoseFix
-            Pose fixes that arrived this cycle; each is applied at its ``sample_seq`` and the
-            filter re-propagated to ``seq``.
+            Pose fixes that arrived this cycle, passed on to :meth:`apply_fixes`. A real-time
+            loop passes none here and calls :meth:`apply_fixes` after sending the torque.
 
         Returns
         -------
         Estimate
-            The pose at ``seq``; ``valid`` is False until a fix initialised the filter.
+            The pose at ``seq``; ``valid`` is False until a fix initialised the filter;
+            ``innovations`` holds this cycle's gyro update, then those of ``fixes``.
 
         Raises
         ------
@@ -352,23 +447,56 @@ class PoseEKF:
             cycle.U = self._increment_variances(dt)
             self._wheel_speeds = (abs(dphi[0]) / dt, abs(dphi[1]) / dt)
         gyro_z = self._gyro_measurement(seq, gyro_rate, interval_cycles == 1)
-        predict_only = wheel_angles is None or gyro_rate is None or gyro_z is None
+        self._predict_only = wheel_angles is None or gyro_rate is None or gyro_z is None
 
         previous = self._history[-1] if self._history else None
         if self._valid and previous is not None and previous.x is not None:
-            self._load(previous)
-            self._predict(dt, dphi, cycle.U)
+            assert previous.P is not None
+            cycle.x, cycle.P = self._predict(previous.x, previous.P, dt, dphi, cycle.U,
+                                             record=True)
             if gyro_z is not None:  # implies a one-cycle odometry interval
                 innovation = self._update_gyro(gyro_z)
                 innovations.append(innovation)
                 if innovation.accepted:
                     cycle.gyro = gyro_z
-            self._store(cycle)
+                self._store(cycle)
         self._history.append(cycle)
         self._last_seq = seq
         if fixes:
             innovations.extend(self._apply_fixes(seq, fixes))
-        return self._estimate(seq, predict_only, tuple(innovations))
+        return self._estimate(tuple(innovations))
+
+    def apply_fixes(self, fixes: Sequence[PoseFix]) -> Estimate:
+        """Apply delayed pose fixes at their sample cycles and re-propagate to the current one.
+
+        No prediction is made: the current cycle is the one of the last :meth:`step`, whose
+        prediction and gyro update are replayed from their stored inputs. Several fixes are
+        applied in sample order with one re-propagation. The next :meth:`step` predicts from
+        the post-fix state, so ``step(seq, w, g); apply_fixes(f)`` gives the same filter as
+        ``step(seq, w, g, f)``.
+
+        Parameters
+        ----------
+        fixes : sequence of PoseFix
+            Fixes that arrived since the last call; each is applied at its ``sample_seq``.
+            Rejected and counted (:attr:`rejected`) when its quality is 0, it was sampled after
+            the current cycle or before the ring buffer; gated on its NIS otherwise.
+
+        Returns
+        -------
+        Estimate
+            The post-fix pose at the current cycle (``seq`` and ``predict_only`` of the last
+            :meth:`step`); ``innovations`` holds one :class:`Innovation` per fix that was
+            gated (accepted or not), in sample order, and nothing else.
+
+        Raises
+        ------
+        RuntimeError
+            When called before the first :meth:`step`.
+        """
+        if self._last_seq is None:
+            raise RuntimeError("apply_fixes() needs a current cycle: call step() first")
+        return self._estimate(tuple(self._apply_fixes(self._last_seq, fixes)))
 
     # -- measurements of this cycle -------------------------------------------------------
 
@@ -406,57 +534,93 @@ class PoseEKF:
 
     # -- filter core ----------------------------------------------------------------------
 
-    def _load(self, cycle: _Cycle) -> None:
-        assert cycle.x is not None and cycle.P is not None
-        # filterpy and _predict replace x and P (never write into them): no copy needed
-        self.kf.x = cycle.x
-        self.kf.P = cycle.P
+    def _load(self, x: tuple[float, ...], P: tuple[float, ...]) -> None:
+        """Put a stored state into filterpy's ``kf.x``, ``kf.P`` (new arrays)."""
+        self.kf.x = np.array(x)
+        self.kf.P = np.array(P).reshape(5, 5)
 
     def _store(self, cycle: _Cycle) -> None:
-        cycle.x = self.kf.x.copy()
-        cycle.P = self.kf.P.copy()
+        """Store filterpy's ``kf.x``, ``kf.P`` as the posterior of ``cycle``."""
+        cycle.x = tuple(self.kf.x.tolist())
+        cycle.P = tuple(self.kf.P.ravel().tolist())
 
     def _predict(
-        self, dt: float, dphi: tuple[float, float] | None, U: tuple[float, float]
-    ) -> None:
-        """Propagate ``kf.x``, ``kf.P`` over one odometry interval (module docstring).
+        self,
+        x: tuple[float, ...],
+        P: tuple[float, ...],
+        dt: float,
+        dphi: tuple[float, float] | None,
+        U: tuple[float, float],
+        *,
+        record: bool = False,
+    ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Return ``(x', P')`` after one odometry interval (module docstring), in floats.
 
-        P' = F P Fᵀ + G U Gᵀ + Q_b, with U the covariance of the two wheel increments and
-        G = d(x')/d(dphi1, dphi2); no wheel frame (``dphi`` None) leaves the state as it is:
-        the next frame's increment covers the gap.
+        P' = F P Fᵀ + G U Gᵀ + Q_b with U = diag(U) the covariance of the two wheel
+        increments and G = d(x')/d(dphi1, dphi2); F is the identity but for F[0, 2], F[1, 2]
+        and a zero row 3, so only those terms are computed. No wheel frame (``dphi`` None)
+        leaves the state as it is: the next frame's increment covers the gap. With
+        ``record`` (live cycles) the result is also put into ``kf.x``, ``kf.P``, with
+        ``kf.F``, ``kf.Q``, ``kf.x_prior``, ``kf.P_prior``.
         """
         if dphi is None:
-            return
-        kf = self.kf
+            if record:
+                self._load(x, P)
+            return x, P
         r, k = self._r, self._k
         d1, d2 = dphi
         ds = 0.5 * r * (d1 + d2)
         dth = k * (d2 - d1)
-        x, y, th, _, bg = kf.x.tolist()
+        x0, x1, th, _, bg = x
         thm = th + 0.5 * dth
         c, s = math.cos(thm), math.sin(thm)
-        kf.x = np.array([x + ds * c, y + ds * s, th + dth, dth / dt, bg])
-        F = _F_TEMPLATE.copy()
-        F[0, 2] = -ds * s
-        F[1, 2] = ds * c
-        hr = 0.5 * r
-        hk = 0.5 * k * ds
-        G = np.array(
-            [
-                [hr * c + hk * s, hr * c - hk * s],
-                [hr * s - hk * c, hr * s + hk * c],
-                [-k, k],
-                [-k / dt, k / dt],
-                [0.0, 0.0],
-            ]
-        )
-        Q = (G * np.array(U)) @ G.T
-        Q[4, 4] += self._var_bias_per_s * dt
-        kf.F = F
-        kf.Q = Q
-        kf.P = F @ kf.P @ F.T + Q
-        kf.x_prior = kf.x.copy()
-        kf.P_prior = kf.P.copy()
+        a, b = -ds * s, ds * c  # F[0, 2], F[1, 2]
+        hr, hk = 0.5 * r, 0.5 * k * ds
+        # G (5 x 2) rows 0..3 (row 4 is zero), and G U
+        g01, g02 = hr * c + hk * s, hr * c - hk * s
+        g11, g12 = hr * s - hk * c, hr * s + hk * c
+        g21, g22 = -k, k
+        g31, g32 = -k / dt, k / dt
+        U1, U2 = U
+        u01, u02, u11, u12 = U1 * g01, U2 * g02, U1 * g11, U2 * g12
+        u21, u22, u31, u32 = U1 * g21, U2 * g22, U1 * g31, U2 * g32
+        q00, q01 = u01 * g01 + u02 * g02, u01 * g11 + u02 * g12
+        q02, q03 = u01 * g21 + u02 * g22, u01 * g31 + u02 * g32
+        q11, q12, q13 = u11 * g11 + u12 * g12, u11 * g21 + u12 * g22, u11 * g31 + u12 * g32
+        q22, q23, q33 = u21 * g21 + u22 * g22, u21 * g31 + u22 * g32, u31 * g31 + u32 * g32
+        q44 = self._var_bias_per_s * dt
+        p00, p01, p02, p04 = P[0], P[1], P[2], P[4]
+        p11, p12, p14 = P[6], P[7], P[9]
+        p22, p24, p44 = P[12], P[14], P[24]
+        # F P Fᵀ on rows/columns 0, 1, 2, 4, plus Q
+        n02 = p02 + a * p22
+        n12 = p12 + b * p22
+        n00 = p00 + a * p02 + a * n02 + q00
+        n01 = p01 + a * p12 + b * n02 + q01
+        n11 = p11 + b * p12 + b * n12 + q11
+        n04, n14 = p04 + a * p24, p14 + b * p24
+        n02, n12, n22, n44 = n02 + q02, n12 + q12, p22 + q22, p44 + q44
+        P_new = (
+            n00, n01, n02, q03, n04,
+            n01, n11, n12, q13, n14,
+            n02, n12, n22, q23, p24,
+            q03, q13, q23, q33, 0.0,
+            n04, n14, p24, 0.0, n44,
+        )  # fmt: skip
+        x_new = (x0 + ds * c, x1 + ds * s, th + dth, dth / dt, bg)
+        if record:
+            kf = self.kf
+            F = _F_TEMPLATE.copy()
+            F[0, 2], F[1, 2] = a, b
+            Q = np.zeros((5, 5))
+            Q[:4, :4] = ((q00, q01, q02, q03), (q01, q11, q12, q13), (q02, q12, q22, q23),
+                         (q03, q13, q23, q33))
+            Q[4, 4] = q44
+            kf.F, kf.Q = F, Q
+            self._load(x_new, P_new)
+            kf.x_prior = kf.x.copy()
+            kf.P_prior = kf.P.copy()
+        return x_new, P_new
 
     def _update_gyro(self, z: float) -> Innovation:
         """Gate and apply one gyro measurement [rad/s] with filterpy's update."""
@@ -527,28 +691,49 @@ class PoseEKF:
             if dirty is not None:
                 self._repropagate(dirty, index)
             cycle = self._history[index]
-            if cycle.x is None:
+            if cycle.x is None or cycle.P is None:
                 self._initialise(fix)
                 cycle.fixes.append((fix, True))
             else:
-                self._load(cycle)
+                self._load(cycle.x, cycle.P)
                 innovation = self._update_pose(fix)
                 innovations.append(innovation)
                 if innovation.accepted:
-                    self._pose_rejections_in_row = 0
+                    self._gated_in_row.clear()
                     cycle.fixes.append((fix, False))
                 else:
-                    self._pose_rejections_in_row += 1
-                    if self._pose_rejections_in_row > POSE_RESET_AFTER:
+                    self._gated_in_row.append(np.array(innovation.innovation))
+                    if self._gated_fixes_agree():
                         self._reset_pose(fix)
                         self.resets += 1
-                        self._pose_rejections_in_row = 0
+                        self._gated_in_row.clear()
                         cycle.fixes.append((fix, True))
             self._store(cycle)
             dirty = index
         if dirty is not None:
             self._repropagate(dirty, len(self._history) - 1)
+            last = self._history[-1]
+            if last.x is not None and last.P is not None:
+                self._load(last.x, last.P)  # kf shows the current cycle
         return innovations
+
+    def _gated_fixes_agree(self) -> bool:
+        """Return True when more than :data:`POSE_RESET_AFTER` fixes in a row were gated out
+        and agree with each other: each innovation is within the pose gate of the newest
+        one, under the covariance ``2 R`` of the difference of two fixes' noise.
+
+        A robot carried elsewhere gives the same offset in every fix; a burst of outliers
+        in random directions does not, and must not move the estimate.
+        """
+        if len(self._gated_in_row) <= POSE_RESET_AFTER:
+            return False
+        newest = self._gated_in_row[-1]
+        for innovation in self._gated_in_row:
+            d = innovation - newest
+            d[2] = wrap_angle(float(d[2]))
+            if float(d @ self._agree_information @ d) > self.gate["pose"]:
+                return False
+        return True
 
     def _index_at(self, sample_seq: int) -> int:
         """Return the index of the newest ring-buffer entry at or before ``sample_seq``."""
@@ -558,35 +743,51 @@ class PoseEKF:
         raise AssertionError("sample_seq before the ring buffer")  # checked by the caller
 
     def _repropagate(self, start: int, stop: int) -> None:
-        """Recompute entries start+1 .. stop from entry ``start`` with their stored inputs."""
+        """Recompute entries start+1 .. stop from entry ``start`` with their stored inputs.
+
+        Predictions and accepted gyro measurements are replayed in floats
+        (:meth:`_predict`, :func:`update_gyro_joseph`); fixes stored at a replayed cycle go
+        through filterpy again (not gated again: the counts stay those of the live decisions).
+        """
         previous = self._history[start]
+        x, P = previous.x, previous.P
+        predict, update, R = self._predict, update_gyro_joseph, self._R_gyro_var
         for cycle in itertools.islice(self._history, start + 1, stop + 1):
-            if previous.x is not None:
-                self._load(previous)
-                self._predict(cycle.dt, cycle.dphi, cycle.U)
+            if x is not None and P is not None:
+                x, P = predict(x, P, cycle.dt, cycle.dphi, cycle.U)
                 if cycle.gyro is not None:
-                    self.kf.update(np.array([cycle.gyro]), _h_gyro_jacobian, _h_gyro,
-                                   R=self._R_gyro)
-            for fix, reset in cycle.fixes:
-                if reset and previous.x is None:
-                    self._initialise(fix)
-                elif reset:
-                    self._reset_pose(fix)
-                else:
-                    self._apply_pose(fix)
-            if previous.x is not None or cycle.fixes:
-                self._store(cycle)
-            previous = cycle
+                    x, P = update(x, P, cycle.gyro, R)
+            if cycle.fixes:
+                self._replay_fixes(cycle, x, P)
+                x, P = cycle.x, cycle.P
+            else:
+                cycle.x, cycle.P = x, P
+
+    def _replay_fixes(
+        self, cycle: _Cycle, x: tuple[float, ...] | None, P: tuple[float, ...] | None
+    ) -> None:
+        """Re-apply the fixes stored at ``cycle`` to the replayed prior ``(x, P)``; store."""
+        if x is not None and P is not None:
+            self._load(x, P)
+        for fix, reset in cycle.fixes:
+            if reset and x is None:
+                self._initialise(fix)
+            elif reset:
+                self._reset_pose(fix)
+            else:
+                self._apply_pose(fix)
+        self._store(cycle)
 
     # -- output -----------------------------------------------------------------------------
 
-    def _estimate(
-        self, seq: int, predict_only: bool, innovations: tuple[Innovation, ...]
-    ) -> Estimate:
+    def _estimate(self, innovations: tuple[Innovation, ...]) -> Estimate:
+        """Return the :class:`Estimate` of the current cycle (the last ring-buffer entry)."""
         last = self._history[-1]
+        seq, predict_only = last.seq, self._predict_only
         if last.x is None or last.P is None:
             return Estimate(seq, 0.0, 0.0, 0.0, (0.0,) * 9, self._v, 0.0, 0.0, False,
                             predict_only, innovations)
-        x, y, theta, omega, bias = last.x.tolist()
-        return Estimate(seq, x, y, theta, tuple(last.P[:3, :3].ravel().tolist()), self._v,
-                        omega, bias, True, predict_only, innovations)
+        x, y, theta, omega, bias = last.x
+        P = last.P
+        return Estimate(seq, x, y, theta, P[0:3] + P[5:8] + P[10:13], self._v, omega, bias,
+                        True, predict_only, innovations)

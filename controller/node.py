@@ -5,8 +5,10 @@ Each cycle k (DESIGN.md, "Two clocks"):
 1. wait for slot k's absolute deadline (real time) — or not at all (lock-step);
 2. send SYNC k; the plant samples its sensors on it;
 3. collect the sensor frames of seq k (encoders, gyro; pose fixes whenever they come);
-4. EKF step, reference at t = k * period, tracking law;
-5. send TORQUE_L/TORQUE_R for seq k, then log the cycle and do housekeeping in the slack.
+4. EKF step (odometry and gyro), reference at t = k * period, tracking law;
+5. send TORQUE_L/TORQUE_R for seq k; then apply the delayed pose fixes that came in (the
+   EKF re-propagates them from their sample time), log the cycle and do housekeeping in
+   the slack.
 
 The timing record of every cycle (``/control/cycle``; all zero in lock-step, whose logs
 must be reproducible bit for bit): ``period_us`` (wake-up to wake-up),
@@ -18,6 +20,7 @@ missed slots are skipped and counted in ``skipped``).
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import time
@@ -331,9 +334,7 @@ class ControllerNode:
             if self.stats.first_sync_wall is None:
                 self.stats.first_sync_wall = time.time()
             sensors, t_sensors = self._await_sensors(k, t_sync)
-            est = self.estimator.step(k, self._wheel_angles(sensors), self._gyro(sensors),
-                                      self.fixes)
-            self.fixes = []
+            est = self.estimator.step(k, self._wheel_angles(sensors), self._gyro(sensors))
             t = k * self.period_s
             ref = self.trajectory.sample(t)
             cmd = self._command(sensors, est, ref)
@@ -341,7 +342,11 @@ class ControllerNode:
             self._send("TORQUE_L", {"torque": cmd.tau1, "seq": seq16, "flags": 1})
             self._send("TORQUE_R", {"torque": cmd.tau2, "seq": seq16, "flags": 1})
             t_done = time.perf_counter()
-            nxt = k + 1 if self.lockstep else self.clock.next_slot(k, t_done)
+            if self.fixes:  # delayed pose fixes: absorbed after the torques are out
+                post = self.estimator.apply_fixes(self.fixes)
+                self.fixes = []
+                est = dataclasses.replace(post, innovations=est.innovations + post.innovations)
+            nxt = k + 1 if self.lockstep else self.clock.next_slot(k, time.perf_counter())
             missed = nxt - (k + 1)
             self.stats.cycles += 1
             self.stats.skipped += missed
@@ -378,6 +383,8 @@ class ControllerNode:
             limit = self.clock.deadline(k) + self.safety.sensor_deadline_fraction * self.period_s
         sensors = self.pending.setdefault(k, CycleSensors())
         while not sensors.complete():
+            if self.lockstep and self.bus.cycle_answered(k):
+                break  # the plant has answered SYNC k: what is missing was lost
             remaining = limit - time.perf_counter()
             if remaining <= 0.0:
                 if self.lockstep:

@@ -271,6 +271,13 @@ class NodeBus:
             msg = self.bus.recv(0.0)
         return frames
 
+    def cycle_answered(self, seq: int) -> bool:
+        """Lock-step: whether the plant is known to have answered SYNC ``seq`` in full.
+
+        A plain bus cannot know (a fault-injecting one can: :mod:`drivers.faults`).
+        """
+        return False
+
     def shutdown(self) -> None:
         """Close the bus; safe to call twice."""
         self.bus.shutdown()

@@ -94,7 +94,7 @@ def resolve_run_options(args: argparse.Namespace) -> RunOptions:
         tables = read_toml(args.config)
         for name in tables:
             if name not in CONFIG_TABLES:
-                raise ConfigError(f'{args.config}: unknown table "[{name}]" '
+                raise ConfigError(f"{args.config}: unknown table {name!r} "
                                   f"(known: {', '.join(CONFIG_TABLES)})")
     values: dict[str, Any] = {}
     run_table = tables.get("run", {})
@@ -104,7 +104,7 @@ def resolve_run_options(args: argparse.Namespace) -> RunOptions:
     aliases = {"rate_hz": "rate", "duration_s": "duration"}
     for key, value in run_table.items():
         if key not in known:
-            raise ConfigError(f'{args.config}: unknown key "run.{key}" '
+            raise ConfigError(f"{args.config}: unknown key {'run.' + key!r} "
                               f"(known: {', '.join(sorted(known))})")
         values[key] = value
     for key in known:

@@ -216,7 +216,7 @@ def dataclass_from_mapping(cls: type[T], values: Mapping[str, Any], where: str) 
     for key, value in values.items():
         if key not in fields:
             known = ", ".join(sorted(fields))
-            raise ConfigError(f'unknown key "{where}.{key}" (known: {known})')
+            raise ConfigError(f"unknown key {where + '.' + str(key)!r} (known: {known})")
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
             kwargs[key] = dataclass_from_mapping(type(default), value, f"{where}.{key}")

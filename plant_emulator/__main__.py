@@ -95,7 +95,10 @@ def run(args: argparse.Namespace) -> int:
             update_run_json(folder, {"plant_stats": {
                 "frames_accepted": node.decoder.accepted,
                 "rejected_frames": dict(node.decoder.rejected), "frames_sent": bus.sent,
-                "plant_time_s": plant.t, "process": process_usage()}})
+                "plant_time_s": plant.t, "process": process_usage(),
+                "faults_injected": dict(getattr(bus, "injected", {}))}})
+            for level, name, text in plant.pop_events():  # e.g. the E-stop after the last SYNC
+                log.event(node.log_time_ns(), level, name, text)
             log.event(node.log_time_ns(), "INFO", "plant_stopped",
                       f"plant emulator stopped at plant time {plant.t:.3f} s, "
                       f"{node.decoder.accepted} frames accepted, rejected: "

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +40,7 @@ from plant_emulator.dynamics import (
     phi2_offset,
     project_phi2,
 )
+from plant_emulator.faults import DeviceFaults
 from plant_emulator.scenarios import Scenario, add_payload
 
 _TIME_EPS_S = 1e-9
@@ -65,12 +67,15 @@ class Plant:
         rad, rad, rad/s, rad/s] in ``world`` (:func:`~plant_emulator.scenarios.initial_state`)
     :param period_s: control period [s]
     :param seed: seed of every random device
-    :raises ValueError: on an initial state of the wrong length or not finite, or a period
-        that is not positive
+    :param faults: device faults (``FaultConfig.devices`` of :mod:`drivers.faults`),
+        emulated by :class:`~plant_emulator.faults.DeviceFaults`
+    :raises ValueError: on an initial state of the wrong length or not finite, a period
+        that is not positive, or an unknown device fault
     """
 
     def __init__(
-        self, scenario: Scenario, initial_state: Sequence[float], period_s: float, seed: int
+        self, scenario: Scenario, initial_state: Sequence[float], period_s: float, seed: int,
+        *, faults: Mapping[str, Any] | None = None,
     ) -> None:
         if len(initial_state) != len(STATE_NAMES):
             raise ValueError(f"Expected initial_state of length {len(STATE_NAMES)} "
@@ -94,8 +99,8 @@ class Plant:
         self._k = 2.0 * self._params.b / self._params.r
         self._payloads = list(scenario.payloads)
         self._events: list[Event] = []
-        gyro_rng, pose_rng = (np.random.default_rng(s)
-                              for s in np.random.SeedSequence(seed).spawn(2))
+        gyro_rng, pose_rng, fault_rng = (np.random.default_rng(s)
+                                         for s in np.random.SeedSequence(seed).spawn(3))
         exact = scenario.ideal
         self._drives = (MotorDrive(NodeId.DRIVE_LEFT, truth.drives, self._events),
                         MotorDrive(NodeId.DRIVE_RIGHT, truth.drives, self._events))
@@ -104,6 +109,7 @@ class Plant:
         self._encoders[1].reset(self._x[4], self._x[5] + self._k * self._x[6])
         self._gyro = Gyro(truth.gyro, period_s, gyro_rng, self._events, exact)
         self._pose = PoseSensor(truth.pose_sensor, pose_rng, self._events, exact)
+        self._faults = DeviceFaults(faults or {}, fault_rng, self._events)
         self._nodes: tuple[NodeStateMachine, ...] = (
             self._drives[0].node, self._drives[1].node, self._gyro.node, self._pose.node)
 
@@ -146,6 +152,8 @@ class Plant:
         """
         if wheel not in (0, 1):
             raise ValueError(f"Expected wheel 0 (left) or 1 (right), but got {wheel}")
+        if self._drive_is_dead(wheel):
+            return
         self._drives[wheel].command(torque_Nm, enable, seq, self.t)
 
     def nmt(self, command: int, node: int) -> None:
@@ -154,8 +162,8 @@ class Plant:
         Node ids this plant does not emulate (the controller's) are ignored; an unknown
         command is logged as an event by each addressed node.
         """
-        for drive in self._drives:
-            if node in (0, drive.node.node):
+        for wheel, drive in enumerate(self._drives):
+            if node in (0, drive.node.node) and not self._drive_is_dead(wheel):
                 drive.nmt(command, self.t)
         for sensor in (self._gyro.node, self._pose.node):
             if node in (0, sensor.node):
@@ -166,20 +174,30 @@ class Plant:
         text = (f"E-stop from node {source_node} (reason {reason}) at t = {self.t:.3f} s: "
                 "all drives off until CLEAR_FAULTS")
         self._events.append(("ERROR", "estop", text))
-        for drive in self._drives:
-            drive.estop(source_node, reason)
+        for wheel, drive in enumerate(self._drives):
+            if not self._drive_is_dead(wheel):
+                drive.estop(source_node, reason)
         self._gyro.node.estop(source_node, reason)
         self._pose.node.estop(source_node, reason)
 
+    def _drive_is_dead(self, wheel: int) -> bool:
+        return bool(self._faults) and self._faults.drive_is_dead(wheel, self.t)
+
     def sample(self, seq: int) -> Sample:
-        """Sample every sensor now (on SYNC ``seq``) and return the readings."""
+        """Sample every sensor now (on SYNC ``seq``) and return the readings (device faults
+        applied)."""
         x = self._x
         phi2_dot = x[5] + self._k * x[6]
-        return Sample(
-            (self._encoders[0].read(x[3], x[5]), self._encoders[1].read(x[4], phi2_dot)),
-            self._gyro.read(x[6]),
-            self._pose.sample(self.t, seq, midpoint_pose(x, self._params)),
-        )
+        encoders = (self._encoders[0].read(x[3], x[5]), self._encoders[1].read(x[4], phi2_dot))
+        gyro = self._gyro.read(x[6])
+        fixes = self._pose.sample(self.t, seq, midpoint_pose(x, self._params))
+        faults = self._faults
+        if faults:
+            t = self.t
+            faults.update(t)
+            encoders, gyro = faults.encoders(t, encoders), faults.gyro(t, gyro)
+            fixes = faults.pose_fixes(t, fixes)
+        return Sample(encoders, gyro, fixes)
 
     def truth(self) -> dict[str, float]:
         """Return the ``/plant/truth`` fields (DESIGN.md) except ``seq`` and ``t``, now.

@@ -121,7 +121,8 @@ def _override(robot: RobotDescription, values: Any, where: str) -> RobotDescript
     merged = robot.to_dict()
     for section, table in values.items():
         if section not in merged:
-            raise ConfigError(f'unknown key "{where}.{section}" (known: {", ".join(merged)})')
+            raise ConfigError(f"unknown key {where + '.' + str(section)!r} "
+                              f"(known: {', '.join(merged)})")
         if not isinstance(table, Mapping):
             raise ConfigError(f"[{where}.{section}] must be a table, got {type(table).__name__}")
         merged[section] = {**merged[section], **table}
@@ -152,7 +153,8 @@ def load_scenario(
     values = dict(overrides or {})
     for key in values:
         if key not in _OVERRIDE_KEYS:
-            raise ConfigError(f'unknown key "scenario.{key}" (known: {", ".join(_OVERRIDE_KEYS)})')
+            raise ConfigError(f"unknown key {'scenario.' + str(key)!r} "
+                              f"(known: {', '.join(_OVERRIDE_KEYS)})")
     substeps = values.get("substeps", MIN_SUBSTEPS)
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < MIN_SUBSTEPS:
         raise ConfigError(f'expected "scenario.substeps" to be an integer >= {MIN_SUBSTEPS}, '

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from controller.estimator import (
@@ -23,6 +24,7 @@ from controller.estimator import (
     Estimate,
     PoseEKF,
     PoseFix,
+    update_gyro_joseph,
     wrap_angle,
 )
 from drivers.robot import DriveSpec, EncoderSpec, GyroSpec, PoseSensorSpec, RobotParams
@@ -272,6 +274,70 @@ def test_nees_flags_a_filter_with_process_noise_100_times_too_small() -> None:
     assert np.mean(mistuned_anees) > high
 
 
+# -- split cycle and re-propagation ------------------------------------------------------
+
+
+def test_split_cycle_gives_the_same_filter_as_step_with_fixes() -> None:
+    run = simulate(seed=8, duration_s=3.0)
+    combined = run_filter(run)
+    ekf = make_ekf()
+    for k, (wheels, rate, arrivals) in enumerate(zip(run.wheels, run.gyro, run.arrivals)):
+        before = ekf.step(k, wheels, rate)
+        assert all(i.sensor == "gyro" for i in before.innovations)
+        if not arrivals:
+            assert before == combined[k]
+            continue
+        after = ekf.apply_fixes(arrivals)
+        assert after.seq == k and after.predict_only == combined[k].predict_only
+        assert all(i.sensor == "pose" for i in after.innovations)
+        assert before.innovations + after.innovations == combined[k].innovations
+        assert (after.x, after.y, after.theta, after.P) == (
+            combined[k].x, combined[k].y, combined[k].theta, combined[k].P)
+
+
+def test_delayed_fix_replay_equals_filtering_each_fix_at_its_sample_time() -> None:
+    run = simulate(seed=7, duration_s=2.0, pose=PoseSensorSpec(dropout_prob=0.0,
+                                                                outlier_prob=0.0))
+    at_sample: list[list[PoseFix]] = [[] for _ in run.arrivals]
+    for fix in (f for arrivals in run.arrivals for f in arrivals):
+        at_sample[fix.sample_seq].append(fix)
+    delayed = [list(a) for a in run.arrivals]
+    latency = round(POSE.latency_s / PERIOD_S)
+    delayed[0], delayed[latency] = at_sample[0], []  # both initialise at cycle 0
+    timely, late = make_ekf(), make_ekf()
+    compared = 0
+    for k, (wheels, rate) in enumerate(zip(run.wheels, run.gyro)):
+        reference = timely.step(k, wheels, rate, at_sample[k])
+        estimate = late.step(k, wheels, rate, delayed[k])
+        if delayed[k] and k > 0:
+            compared += 1
+            assert (estimate.x, estimate.y, estimate.theta) == pytest.approx(
+                (reference.x, reference.y, reference.theta), rel=0.0, abs=1e-12)
+            assert estimate.P == pytest.approx(reference.P, rel=1e-9, abs=1e-18)
+    assert compared >= 30 and late.rejected == timely.rejected
+
+
+def test_scalar_gyro_update_matches_filterpy_joseph_update() -> None:
+    rng = np.random.default_rng(9)
+    H = np.array([[0.0, 0.0, 0.0, 1.0, 1.0]])
+    for _ in range(200):
+        A = rng.normal(size=(5, 5)) * rng.uniform(1e-4, 1.0, size=5)
+        P = A @ A.T + 1e-9 * np.eye(5)
+        x, z, R = rng.normal(size=5), float(rng.normal()), float(rng.uniform(1e-6, 1e-2))
+        kf = ExtendedKalmanFilter(dim_x=5, dim_z=1)
+        kf.x, kf.P = x.copy(), P.copy()
+        kf.update(np.array([z]), lambda _: H, lambda s: s[3:4] + s[4:5], R=np.array([[R]]))
+        x_post, P_post = update_gyro_joseph(tuple(x), tuple(P.ravel()), z, R)
+        np.testing.assert_allclose(x_post, kf.x, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(np.reshape(P_post, (5, 5)), kf.P, rtol=0.0,
+                                   atol=1e-12 * float(np.max(np.abs(P))))
+
+
+def test_apply_fixes_before_the_first_step_raises() -> None:
+    with pytest.raises(RuntimeError, match=r"call step\(\) first"):
+        make_ekf().apply_fixes([PoseFix(0.0, 0.0, 0.0, 1, 0)])
+
+
 # -- inputs and bookkeeping --------------------------------------------------------------
 
 
@@ -344,6 +410,20 @@ def test_persistent_disagreement_resets_the_pose() -> None:
     assert estimate.x == pytest.approx(1.0, abs=0.02)
 
 
+def test_outlier_burst_in_random_directions_does_not_reset_the_pose() -> None:
+    ekf = make_ekf()
+    rng = np.random.default_rng(10)
+    for k in range(2000):
+        fixes = [PoseFix(0.0, 0.0, 0.0, 1, k)] if k % 50 == 0 else []
+        if 100 <= k < 1100 and fixes:  # 1 s of multipath: 20 fixes 0.5 m off, any direction
+            direction = rng.uniform(-math.pi, math.pi)
+            fixes = [PoseFix(0.5 * math.cos(direction), 0.5 * math.sin(direction), 0.0, 1, k)]
+        estimate = ekf.step(k, (0.0, 0.0), 0.0, fixes)
+        assert math.hypot(estimate.x, estimate.y) < 0.01
+    assert ekf.rejected["pose"] == 20
+    assert ekf.resets == 0
+
+
 def test_wrap_angle_maps_to_half_open_interval() -> None:
     assert wrap_angle(math.pi) == pytest.approx(math.pi)
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
@@ -356,6 +436,7 @@ def test_wrap_angle_maps_to_half_open_interval() -> None:
         ({"gate_probability": 1.0}, "gate_probability"),
         ({"history": 0}, "history"),
         ({"q_scale": 0.0}, "q_scale"),
+        ({"slip_variance_per_rad": -1e-6}, "slip_variance_per_rad"),
     ],
 )
 def test_bad_arguments_raise_value_error(kwargs: dict[str, float], match: str) -> None:

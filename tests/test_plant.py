@@ -220,13 +220,13 @@ def test_scenario_overrides_apply_to_truth_and_nominal() -> None:
 
 @pytest.mark.parametrize("name, overrides, message", [
     ("fast", None, 'unknown scenario "fast"'),
-    ("default", {"subteps": 4}, 'unknown key "scenario.subteps"'),
+    ("default", {"subteps": 4}, "unknown key 'scenario.subteps'"),
     ("default", {"substeps": 2}, '"scenario.substeps" to be an integer >= 4'),
     ("default", {"mass_scale": 1.5}, '"scenario.mass_scale" applies to scenario "mismatch"'),
-    ("default", {"truth": {"robot": {"mc": 1.0}}}, 'unknown key "scenario.truth.robot.mc"'),
-    ("default", {"truth": {"wheels": {}}}, 'unknown key "scenario.truth.wheels"'),
+    ("default", {"truth": {"robot": {"mc": 1.0}}}, "unknown key 'scenario.truth.robot.mc'"),
+    ("default", {"truth": {"wheels": {}}}, "unknown key 'scenario.truth.wheels'"),
     ("default", {"nominal": {"robot": {"m_c": -1.0}}}, "robot.m_c must be positive"),
-    ("payload", {"payloads": [{"t_s": 1.0, "kg": 1.0}]}, 'unknown key "scenario.payloads.kg"'),
+    ("payload", {"payloads": [{"t_s": 1.0, "kg": 1.0}]}, "unknown key 'scenario.payloads.kg'"),
 ])
 def test_bad_scenario_configuration_names_the_key(
     name: str, overrides: dict | None, message: str
