@@ -15,7 +15,7 @@ from typing import Any
 from controller.estimator import PoseEKF
 from controller.laws import CONTROLLER_NAMES, make_controller
 from controller.node import ACCEPTED_FRAMES, ControllerNode, SafetyLimits
-from controller.timing import apply_realtime
+from drivers.realtime import apply_realtime
 from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
 from drivers import protocol
 from drivers.bus import open_bus

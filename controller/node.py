@@ -392,7 +392,8 @@ class ControllerNode:
                         f"lock-step: no sensor frames for cycle {k} within "
                         f"{self.safety.lockstep_sensor_timeout_s:g} s: the plant stopped")
                 break
-            self._receive(remaining)
+            # real time: poll, never block: a core that idles wakes tens of µs late
+            self._receive(0.0 if not self.lockstep else remaining)
         return sensors, time.perf_counter()
 
     def _wheel_angles(self, sensors: CycleSensors) -> tuple[float, float] | None:

@@ -1,4 +1,4 @@
-"""The fixed-rate cycle: absolute deadlines, sleep-then-spin waits, overrun policy, --rt.
+"""The fixed-rate cycle: absolute deadlines, sleep-then-spin waits, overrun policy.
 
 Deadlines are absolute, ``t0 + k * period`` on ``time.perf_counter`` (CLOCK_MONOTONIC), so
 lateness never accumulates into drift. Each wait sleeps until ``spin_s`` before the deadline
@@ -12,13 +12,10 @@ next cycle starts at the first deadline still ahead. ``seq`` therefore skips too
 
 from __future__ import annotations
 
-import gc
 import math
-import os
 import time
 from dataclasses import dataclass
 
-from drivers.errors import ConfigError
 
 #: default spin window before each deadline [s]
 DEFAULT_SPIN_S = 200e-6
@@ -63,36 +60,3 @@ class DeadlineClock:
         if now > self.deadline(nxt):
             nxt = int(math.floor((now - self.t0) / self.period_s)) + 1
         return nxt
-
-
-def apply_realtime(requested: bool, cpu: int | None = None, priority: int = 50) -> str:
-    """Ask for SCHED_FIFO, CPU affinity and GC control; return what was granted, in words.
-
-    Without ``requested`` only the garbage collector's existing objects are frozen (cheap
-    and always safe). With it, the process asks for SCHED_FIFO at ``priority``, pins itself
-    to ``cpu`` (default: the last CPU) and disables automatic GC (the loop collects the
-    young generation in its idle time instead).
-
-    :raises ConfigError: when ``requested`` and the scheduler refuses (no permission)
-    """
-    gc.freeze()
-    if not requested:
-        return "rt: not requested (SCHED_OTHER, automatic GC)"
-    granted: list[str] = []
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        granted.append(f"SCHED_FIFO priority {priority}")
-    except PermissionError:
-        raise ConfigError(
-            "--rt: SCHED_FIFO refused (no permission); run as root, grant CAP_SYS_NICE, "
-            "or set an rtprio limit in /etc/security/limits.conf"
-        ) from None
-    cpus = sorted(os.sched_getaffinity(0))
-    target = cpus[-1] if cpu is None else cpu
-    if target not in cpus:
-        raise ConfigError(f"--rt: CPU {target} is not available (have {cpus})")
-    os.sched_setaffinity(0, {target})
-    granted.append(f"pinned to CPU {target} of {len(cpus)}")
-    gc.disable()
-    granted.append("automatic GC off (young generation collected in idle time)")
-    return "rt: " + "; ".join(granted)

@@ -12,6 +12,7 @@ from typing import Any
 from drivers import protocol
 from drivers.bus import open_bus
 from drivers.faults import load_faults, wrap_bus
+from drivers.realtime import apply_realtime
 from drivers.cli import (add_run_arguments, prepare_run_folder, process_usage,
                          resolve_run_options, run_main, update_run_json)
 from drivers.robot import load_robot
@@ -62,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         start = initial_pose_from_text(args.start_pose)
         state = initial_state(start, DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
     faults = load_faults(options.faults, options.tables.get("faults"))
+    rt_text = apply_realtime(options.rt, cpu=0)
     folder = prepare_run_folder(options.out)
     plant = Plant(scenario, state, options.period_s, options.seed, faults=faults.devices)
     accept = [protocol.FRAME_BY_NAME[name].frame_id for name in ACCEPTED_FRAMES]
@@ -70,12 +72,14 @@ def run(args: argparse.Namespace) -> int:
     bus = wrap_bus(bus, faults, role="plant", seed=options.seed, lockstep=options.lockstep,
                    period_s=options.period_s)
     signal.signal(signal.SIGTERM, _terminate)
+    if options.rt:
+        print(f"plant: {rt_text}", file=sys.stderr)
     update_run_json(folder, {
         "robot": plant.true_parameters(),
         "plant": {"scenario": scenario.name, "seed": options.seed, "rate_hz": options.rate_hz,
                   "lockstep": options.lockstep, "substeps": scenario.substeps,
                   "initial_state": state, "bus": choice.to_dict(),
-                  "faults": faults.to_dict(),
+                  "faults": faults.to_dict(), "rt": rt_text,
                   "truth": scenario.truth.to_dict()},
     })
     metadata = {"plant": {"scenario": scenario.name, "seed": str(options.seed),

@@ -10,6 +10,7 @@ commands are held from the substep in which they arrive. Plant time starts at th
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from collections.abc import Sequence
@@ -202,7 +203,6 @@ class PlantNode:
                     self.send_heartbeats()
                     self.next_heartbeat = now + HEARTBEAT_S
             timeout = 0.05 if self.lockstep else 0.01
-            prepare_at = None
             if self.started and not self.lockstep:
                 prepare_at = (self.t0_wall + (self.last_seq + 1) * self.period_s
                               - PREPARE_S)
@@ -224,6 +224,8 @@ class PlantNode:
                 budget = prepare_at - time.perf_counter() - 50e-6
                 if budget > 0.0:
                     self.log.service(budget)
+                    if not gc.isenabled() and self.last_seq % 100 == 0:
+                        gc.collect(0)  # --rt turned automatic GC off
             else:
                 self.log.service(0.0005)
             if stop_after_s is not None and self.plant.t >= stop_after_s:
