@@ -92,7 +92,7 @@ class DriveSpec:
     #: first-order torque lag time constant [s]; 0 = none
     torque_lag_s: float = 0.002
     #: command watchdog: no valid torque frame for this long disarms the drive [s]
-    watchdog_s: float = 0.05
+    watchdog_s: float = 0.1
     #: viscous wheel friction [N m s/rad]
     viscous_Nms: float = 0.01
     #: Coulomb wheel friction [N m], smoothed by tanh(phi_dot / coulomb_vel)

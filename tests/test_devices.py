@@ -24,7 +24,7 @@ from plant_emulator.devices import (
 DT = 0.25e-3  # substep [s]
 
 
-NO_LAG = DriveSpec(torque_lag_s=0.0)
+NO_LAG = DriveSpec(torque_lag_s=0.0, watchdog_s=0.05)  # the tests count a 50 ms watchdog
 
 
 def armed_drive(spec: DriveSpec = NO_LAG) -> tuple[MotorDrive, list[Event]]:

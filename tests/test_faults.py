@@ -317,7 +317,7 @@ def test_drive_that_stops_answering_is_a_safe_stop_with_status_3(tmp_path: Path)
     names = {name for _, name, _ in events(out, "plant")}
     assert {"fault.dead_drive", "drive_left.watchdog"} <= names
     truth = read_topic_table(out / "plant.mcap", "/plant/truth")
-    after = truth["t"] >= 2.05  # the drive's own 50 ms command watchdog
+    after = truth["t"] >= 2.1  # the drive's own 100 ms command watchdog
     assert after.any() and np.all(truth["tau1"][after] == 0.0)
     controller_events = events(out, "controller")
     assert ("disarmed", "zero torque and disarm: sensor watchdog") in [

@@ -110,7 +110,7 @@ def test_watchdog_stops_a_plant_whose_controller_fell_silent() -> None:
     plant = make_plant("default")
     lockstep(plant, 100)
     plant.pop_events()
-    plant.advance(4 * 50)  # 50 ms since the last command: torque held until now
+    plant.advance(4 * 100)  # the default 100 ms since the last command: torque held until now
     assert plant.truth()["tau1"] != 0.0
     plant.advance(1)
     assert (plant.truth()["tau1"], plant.truth()["tau2"]) == (0.0, 0.0)

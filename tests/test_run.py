@@ -17,6 +17,23 @@ from logs.reader import read_topic_table
 pytestmark = pytest.mark.slow
 
 
+#: real-time runs in tests: watchdogs wide enough that a loaded CI machine's stalls do not
+#: end them (the watchdogs themselves are tested in tests/test_faults.py)
+TOLERANT_CONFIG = """
+[safety]
+sensor_timeout_s = 1.0
+heartbeat_timeout_s = 2.0
+[scenario.truth.drives]
+watchdog_s = 0.5
+"""
+
+
+def tolerant_config(tmp_path: Path) -> str:
+    path = tmp_path / "tolerant.toml"
+    path.write_text(TOLERANT_CONFIG)
+    return str(path)
+
+
 def wmr_hil(*argv: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "wmr_hil", *argv], capture_output=True,
                           text=True, timeout=timeout)
@@ -57,6 +74,7 @@ def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
 
 def _start_realtime(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], dict[str, int]]:
     proc = subprocess.Popen([sys.executable, "-m", "wmr_hil", "run", "--duration", "60",
+                             "--config", tolerant_config(tmp_path),
                              "--bus-kwargs", f"port={port}", "--out", str(tmp_path / "rt")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     run_json = tmp_path / "rt" / "run.json"
@@ -148,8 +166,9 @@ def test_every_scenario_runs_in_lockstep(tmp_path: Path, bus_port: int, scenario
 
 @pytest.mark.parametrize("scenario", ["ideal", "payload"])
 def test_scenarios_run_in_real_time(tmp_path: Path, bus_port: int, scenario: str) -> None:
-    result = wmr_hil("run", "--duration", "3", "--scenario", scenario, "--bus-kwargs",
-                     f"port={bus_port}", "--out", str(tmp_path / scenario))
+    result = wmr_hil("run", "--duration", "3", "--scenario", scenario, "--config",
+                     tolerant_config(tmp_path), "--bus-kwargs", f"port={bus_port}", "--out",
+                     str(tmp_path / scenario))
     assert result.returncode == 0, result.stderr
     truth = read_topic_table(tmp_path / scenario / "plant.mcap", "/plant/truth")
     assert truth["seq"].size > 2000  # real time may skip slots; most cycles are there
