@@ -33,14 +33,28 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+#: watchdogs wide enough that a host stall is measured (as lateness and misses) instead of
+#: ending the run; the defaults (drive 100 ms, sensors 100 ms) are tested elsewhere
+TOLERANT_CONFIG = """
+[safety]
+sensor_timeout_s = 1.0
+heartbeat_timeout_s = 2.0
+[scenario.truth.drives]
+watchdog_s = 1.0
+"""
+
+
 def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, object]:
     """Measure the floor and one real-time run at ``rate`` Hz; return the figures."""
     floor = json.loads(subprocess.run(
         [sys.executable, "-m", "benchmarks.bare_loop", "--rate", str(rate), "--duration",
          str(duration)], capture_output=True, text=True, check=True).stdout)
     out = Path(tempfile.mkdtemp(prefix=f"wmr-bench-{int(rate)}-"))
+    config = out.with_suffix(".toml")
+    config.write_text(TOLERANT_CONFIG)
     cmd = [sys.executable, "-m", "wmr_hil", "run", "--rate", str(rate), "--duration",
-           str(duration), "--bus-kwargs", f"port={_free_port()}", "--out", str(out), *extra]
+           str(duration), "--config", str(config), "--bus-kwargs", f"port={_free_port()}",
+           "--out", str(out), *extra]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
         raise SystemExit(f"run at {rate} Hz failed: {result.stderr.strip()}")
@@ -95,6 +109,7 @@ def main() -> None:
     rows = [bench_rate(rate, args.duration, extra) for rate in args.rates]
     table = format_table(rows)
     text = (f"Real-time timing, {args.duration:.0f} s per rate, host-local udp_multicast, "
+            "watchdogs widened to 1 s so that host stalls are measured, not fatal, "
             f"{platform.machine()} {platform.python_implementation()} "
             f"{platform.python_version()}, `python -m benchmarks.timing --duration "
             f"{args.duration:.0f}`.\n\n{table}\n")

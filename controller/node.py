@@ -49,6 +49,8 @@ ACCEPTED_FRAMES = (
 )
 DRIVE_NODES = (int(NodeId.DRIVE_LEFT), int(NodeId.DRIVE_RIGHT))
 PLANT_NODES = (*DRIVE_NODES, int(NodeId.IMU), int(NodeId.POSE_SENSOR))
+#: log messages queued beyond this are serialised even at the cost of the next deadline
+MAX_LOG_BACKLOG = 20000
 #: heartbeat period of the controller node [s]
 HEARTBEAT_S = 0.1
 #: Foxglove pose/tf messages are written every this many cycles (the per-cycle topics have all)
@@ -61,7 +63,7 @@ class SafetyLimits:
 
     #: encoder frames missing for this long (and at least 3 periods) trip the sensor
     #: watchdog [s]
-    sensor_timeout_s: float = 0.1
+    sensor_timeout_s: float = 0.25
     #: no plant heartbeat for this long is a lost plant [s] (real time)
     heartbeat_timeout_s: float = 0.5
     #: start-up: wait this long for the plant's heartbeats [s]
@@ -367,6 +369,10 @@ class ControllerNode:
                       - time.perf_counter())
             if self.lockstep:
                 budget = 0.01
+            elif self.log.backlog > MAX_LOG_BACKLOG:
+                # the loop cannot keep up with its log: losing slots beats losing log data
+                # or growing without bound; the slots this costs are skipped and counted
+                budget = max(budget, 0.005)
             if budget > 0.0:
                 self.log.service(budget)
                 if gc_disabled and time.perf_counter() < self.clock.deadline(nxt) - 5e-4:

@@ -297,11 +297,11 @@ def test_five_percent_sensor_frame_loss_still_tracks(tmp_path: Path, baseline: P
 @pytest_slow
 def test_loss_burst_longer_than_the_sensor_timeout_is_a_safe_stop(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    result = wmr_run(out, "plant.burst=0.001:400")
+    result = wmr_run(out, "plant.burst=0.001:1200")  # about 300 cycles of sensor frames
     assert result.returncode == 3, result.stderr
     last = result.stderr.strip().splitlines()
     assert any(line.startswith("wmr-controller: error: sensor watchdog: no encoder frames "
-                               "for 0.100 s") for line in last)
+                               "for 0.250 s") for line in last)
     assert stats(out)["exit_reason"] == "sensor watchdog"
 
 
@@ -311,8 +311,8 @@ def test_drive_that_stops_answering_is_a_safe_stop_with_status_3(tmp_path: Path)
     result = wmr_run(out, "dead_drive=left@2s")
     assert result.returncode == 3, result.stderr
     errors = [line for line in result.stderr.splitlines() if "error:" in line]
-    assert errors == [("wmr-controller: error: sensor watchdog: no encoder frames for 0.100 s "
-                      "(cycles 2000..2099)")]
+    assert errors == [("wmr-controller: error: sensor watchdog: no encoder frames for 0.250 s "
+                      "(cycles 2000..2249)")]
     assert stats(out)["exit_reason"] == "sensor watchdog"
     names = {name for _, name, _ in events(out, "plant")}
     assert {"fault.dead_drive", "drive_left.watchdog"} <= names
