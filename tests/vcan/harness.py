@@ -54,9 +54,11 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 #: Downloads, the extracted kernel and the initramfs (gitignored).
 CACHE_DIR = Path(__file__).resolve().parent / ".cache"
 #: Run directories (command script, output, exit status), shared with the guest over 9p.
-#: Not under /tmp: the guest has its own tmpfs there (9p cannot serve unlinked open files,
-#: which ``tempfile.TemporaryFile`` and pytest's capture rely on).
 RUNS_DIR = CACHE_DIR / "runs"
+#: The guest's TMPDIR: its own tmpfs, since 9p cannot serve unlinked open files, which
+#: ``tempfile.TemporaryFile`` and pytest's capture rely on. The host's /tmp stays visible,
+#: so a work tree under /tmp (a CI clone, say) runs in the guest at the same path.
+GUEST_TMPDIR = "/dev/shm"
 
 #: Environment variable set to ``"1"`` inside the guest; see :func:`in_guest`.
 GUEST_ENV_VAR = "WMR_VCAN_GUEST"
@@ -126,7 +128,6 @@ mount --bind /sys /host/sys
 mount --bind /dev /host/dev
 mkdir -p /host/dev/shm
 mount -t tmpfs -o mode=1777 shm /host/dev/shm
-mount -t tmpfs -o mode=1777 tmp /host/tmp
 
 ip link set lo up
 ip link add dev vcan0 type vcan || fail "cannot create vcan0"
@@ -416,6 +417,7 @@ def _guest_environment(extra: Mapping[str, str] | None) -> dict[str, str]:
         "LANG": "C.UTF-8",
         "TERM": "dumb",
         "PYTHONUNBUFFERED": "1",
+        "TMPDIR": GUEST_TMPDIR,
         "WMR_GUEST_PYTHON": sys.executable,
         GUEST_ENV_VAR: "1",
     }
@@ -466,8 +468,8 @@ def run_in_guest(
 
     The command runs in ``cwd`` with PATH (the directory of ``sys.executable`` first, so
     ``python`` is this interpreter), HOME, PYTHONPATH and VIRTUAL_ENV as here, plus
-    ``WMR_VCAN_GUEST=1`` and ``env``. ``vcan0`` and ``lo`` are up; ``/tmp`` and
-    ``/dev/shm`` are the guest's own tmpfs, everything else is the host's file system.
+    ``WMR_VCAN_GUEST=1`` and ``env``. ``vcan0`` and ``lo`` are up; ``/dev/shm`` is the
+    guest's own tmpfs and its TMPDIR, everything else is the host's file system.
 
     Parameters
     ----------
@@ -476,7 +478,7 @@ def run_in_guest(
     timeout_s : float
         Seconds for boot plus command; QEMU is killed when they run out.
     cwd : path-like
-        Directory the command runs in (a host path, the same in the guest; not under /tmp).
+        Directory the command runs in (a host path, the same in the guest).
     env : mapping of str to str, optional
         Extra environment variables.
     stream : text file, optional
@@ -497,15 +499,13 @@ def run_in_guest(
     NestedGuestError
         When called inside the guest.
     ValueError
-        When ``argv`` is empty or ``cwd`` is under /tmp.
+        When ``argv`` is empty.
     """
     if in_guest():
         raise NestedGuestError("already inside the vcan guest: it cannot boot another one")
     if not argv:
         raise ValueError("argv must name a command")
     workdir = Path(cwd).resolve()
-    if workdir == Path("/tmp") or Path("/tmp") in workdir.parents:
-        raise ValueError(f"cwd {workdir} is under /tmp, which the guest does not share")
     image = ensure_image()
     if any(character.isspace() for character in str(RUNS_DIR)):
         raise GuestError(

@@ -27,7 +27,7 @@ print(json.dumps({
     "in_guest": os.environ.get("WMR_VCAN_GUEST"),
     "interfaces": sorted(os.listdir("/sys/class/net")),
     "shm": mounts.get("/dev/shm"),
-    "tmp": mounts.get("/tmp"),
+    "tmpdir": os.environ.get("TMPDIR"),
 }))
 sys.exit(7)
 """
@@ -64,7 +64,7 @@ def test_guest_runs_command_with_host_interpreter_environment_and_exit_status(
         "in_guest": "1",
         "interfaces": ["lo", "vcan0"],
         "shm": "tmpfs",
-        "tmp": "tmpfs",
+        "tmpdir": "/dev/shm",
     }
     assert result.boot_s > 0
 
@@ -82,15 +82,6 @@ def test_run_in_guest_refuses_to_boot_inside_the_guest(monkeypatch: pytest.Monke
     monkeypatch.setattr(harness, "ensure_image", lambda: pytest.fail("tried to build an image"))
     with pytest.raises(harness.NestedGuestError, match="already inside the vcan guest"):
         harness.run_in_guest(["true"])
-
-
-def test_run_in_guest_refuses_a_cwd_the_guest_does_not_share(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
-    monkeypatch.delenv(harness.GUEST_ENV_VAR, raising=False)
-    monkeypatch.setattr(harness, "ensure_image", lambda: pytest.fail("tried to build an image"))
-    with pytest.raises(ValueError, match="under /tmp"):
-        harness.run_in_guest(["true"], cwd="/tmp")
 
 
 def test_apt_failure_is_reported_as_guest_unavailable(monkeypatch: pytest.MonkeyPatch) -> None:

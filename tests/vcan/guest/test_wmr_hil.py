@@ -26,7 +26,7 @@ pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 
 REPO = Path(__file__).resolve().parents[3]
 WMR_DBC = REPO / "drivers" / "wmr.dbc"
-#: run folders must live on the 9p share, not in the guest's /tmp tmpfs
+#: run folders must live on the 9p share, not in the guest's TMPDIR tmpfs
 RUNS = REPO / "tests" / "vcan" / ".cache" / "runs"
 
 
