@@ -16,21 +16,16 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+from benchmarks.common import free_port, publish
 from logs.summary import summarize_run
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "timing.md"
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 #: watchdogs wide enough that a host stall is measured (as lateness and misses) instead of
@@ -53,7 +48,7 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, obje
     config = out.with_suffix(".toml")
     config.write_text(TOLERANT_CONFIG)
     cmd = [sys.executable, "-m", "wmr_hil", "run", "--rate", str(rate), "--duration",
-           str(duration), "--config", str(config), "--bus-kwargs", f"port={_free_port()}",
+           str(duration), "--config", str(config), "--bus-kwargs", f"port={free_port()}",
            "--out", str(out), *extra]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
@@ -113,10 +108,7 @@ def main() -> None:
             f"{platform.machine()} {platform.python_implementation()} "
             f"{platform.python_version()}, `python -m benchmarks.timing --duration "
             f"{args.duration:.0f}`.\n\n{table}\n")
-    print(text)
-    if args.write:
-        DOCS.parent.mkdir(parents=True, exist_ok=True)
-        DOCS.write_text(text)
+    publish(text, DOCS, args.write)
 
 
 if __name__ == "__main__":

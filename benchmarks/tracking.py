@@ -19,7 +19,6 @@ import argparse
 import concurrent.futures
 import itertools
 import math
-import socket
 import subprocess
 import sys
 import tempfile
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import free_port, publish
 from logs.reader import read_topic_table
 from logs.summary import summarize_run
 
@@ -36,11 +36,6 @@ TRAJECTORIES = ("circle", "figure-eight", "line")
 SCENARIOS = ("ideal", "default", "mismatch", "payload")
 CONTROLLERS = ("hierarchical", "hierarchical-paper", "kanayama-pi", "backstepping")
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def window_for(scenario: str, duration: float) -> float:
@@ -55,7 +50,7 @@ def run_case(trajectory: str, scenario: str, controller: str, duration: float,
     out = root / f"{trajectory}-{scenario}-{controller}"
     cmd = [sys.executable, "-m", "wmr_hil", "run", "--lockstep", "--duration", str(duration),
            "--trajectory", trajectory, "--scenario", scenario, "--controller", controller,
-           "--seed", str(seed), "--bus-kwargs", f"port={_free_port()}", "--out", str(out)]
+           "--seed", str(seed), "--bus-kwargs", f"port={free_port()}", "--out", str(out)]
     result = subprocess.run(cmd, capture_output=True, text=True)
     row: dict[str, Any] = {"trajectory": trajectory, "scenario": scenario,
                            "controller": controller, "status": result.returncode}
@@ -123,10 +118,7 @@ def main() -> None:
             f"{args.seed}, EKF in the loop; steady-state window from 20 s (payload: 30 s). "
             f"`python -m benchmarks.tracking --duration {args.duration:.0f}`; run folders in "
             f"{root}.\n\n{table}\n")
-    print(text)
-    if args.write:
-        DOCS.parent.mkdir(parents=True, exist_ok=True)
-        DOCS.write_text(text)
+    publish(text, DOCS, args.write)
 
 
 if __name__ == "__main__":
