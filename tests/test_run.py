@@ -16,6 +16,9 @@ from logs.reader import read_topic_table
 
 pytestmark = pytest.mark.slow
 
+#: a hop limit that would let multicast leave the host: the rig must refuse it
+REFUSED_HOP_LIMIT = 1
+
 
 #: real-time runs in tests: watchdogs wide enough that a loaded CI machine's stalls do not
 #: end them (the watchdogs themselves are tested in tests/test_faults.py)
@@ -143,7 +146,7 @@ def test_controller_without_plant_times_out_with_a_hint(tmp_path: Path, bus_port
     (["--duration", "0"], "--duration"),
     (["--trajectory", "no-such-trajectory"], "no-such-trajectory"),
     (["--config", "/nonexistent.toml"], "no such file"),
-    (["--bus-kwargs", "hop_limit=1", "-i", "udp_multicast"], "hop_limit"),
+    (["--bus-kwargs", f"hop_limit={REFUSED_HOP_LIMIT}", "-i", "udp_multicast"], "hop_limit"),
 ])
 def test_bad_input_gets_one_line_and_status_2(tmp_path: Path, argv: list[str], text: str
                                               ) -> None:
