@@ -20,6 +20,7 @@ import can
 
 from drivers import protocol
 from drivers.bus import NodeBus
+from drivers.errors import ConfigError
 from drivers.protocol import NodeId
 from logs.schemas import pose_in_frame
 from logs.writer import LogWriter
@@ -234,8 +235,6 @@ class PlantNode:
 
 def initial_pose_from_text(text: str) -> tuple[float, float, float]:
     """Parse ``X,Y,THETA_DEG`` (midpoint [m], heading [deg]) into (x, y, theta [rad])."""
-    from drivers.errors import ConfigError
-
     parts: Sequence[str] = text.split(",")
     try:
         x, y, theta_deg = (float(p) for p in parts)
