@@ -49,7 +49,7 @@ from drivers.motor import WHEELS, WheelSample, driver_class, make_driver
 from drivers.protocol import EstopReason, NodeId, NodeState
 from drivers.realtime import DurationHistogram
 from drivers.robot import RobotDescription
-from logs.schemas import frame_transform, line_strip_scene, pose_in_frame
+from logs.schemas import POSE_ROW, TRANSFORM_ROW, line_strip_scene, planar_pose_values
 from logs.writer import LogWriter
 
 #: native frames the controller itself consumes with synchronous drives, besides the
@@ -196,14 +196,29 @@ class ControllerNode:
         self._last_enc_seq = 0
         self._last_cmd = (0.0, 0.0)
         ch = log.channel
+        row = log.row_channel
+        # the per-cycle topics are rows: their values in this order (see _log_cycle)
         self._ch = {
-            "cycle": ch("/control/cycle"), "reference": ch("/control/reference"),
-            "command": ch("/control/command"), "internal": ch("/control/internal"),
-            "state": ch("/estimator/state"), "innovation": ch("/estimator/innovation"),
+            "cycle": row("/control/cycle", (
+                "seq", "t", "period_us", "lateness_us", "compute_us", "sensor_wait_us",
+                "latency_us", "deadline_miss", "skipped", "tau1_cmd", "tau2_cmd")),
+            "reference": row("/control/reference", (
+                "seq", "t", "x1r", "y1r", "x2r", "y2r", "x3r", "y3r", "theta_r", "phi1_r",
+                "phi2_r", "phi1_c", "theta_c", "x_mr", "y_mr")),
+            "command": row("/control/command", (
+                "seq", "t", "tau1_cmd", "tau2_cmd", "tau1_sent", "tau2_sent", "saturated"),
+                constants={"controller": self.law.name}),
+            "state": row("/estimator/state", (
+                "seq", "t", "x", "y", "theta", "P", "v", "omega", "gyro_bias", "valid",
+                "predict_only")),
+            "internal": ch("/control/internal"), "innovation": ch("/estimator/innovation"),
             "heartbeat": ch("/bus/heartbeat"), "reject": ch("/bus/rejections"),
-            "pose_est": ch("/pose/estimate", "foxglove.PoseInFrame"),
-            "pose_ref": ch("/pose/reference", "foxglove.PoseInFrame"),
-            "tf": ch("/tf", "foxglove.FrameTransform"),
+            "pose_est": row("/pose/estimate", POSE_ROW, schema_name="foxglove.PoseInFrame",
+                            constants={"frame_id": "world"}),
+            "pose_ref": row("/pose/reference", POSE_ROW, schema_name="foxglove.PoseInFrame",
+                            constants={"frame_id": "world"}),
+            "tf": row("/tf", TRANSFORM_ROW, schema_name="foxglove.FrameTransform",
+                      constants={"parent_frame_id": "world", "child_frame_id": "base_link"}),
             "scene": ch("/scene/reference_path", "foxglove.SceneUpdate"),
         }
 
@@ -544,27 +559,21 @@ class ControllerNode:
                    sensor_wait: float, compute: float, latency: float, missed: int) -> None:
         ns = self.log_time_ns(k)
         write = self.log.write
+        row = self.log.write_row
         ch = self._ch
         if self.lockstep:  # no wall clock in a lock-step log: it must be reproducible
             period = lateness = compute = sensor_wait = latency = 0.0
-        write(ch["cycle"], ns, {
-            "seq": k, "t": t, "period_us": period * 1e6, "lateness_us": lateness * 1e6,
-            "compute_us": compute * 1e6, "sensor_wait_us": sensor_wait * 1e6,
-            "latency_us": latency * 1e6, "deadline_miss": bool(missed), "skipped": missed,
-            "tau1_cmd": cmd.tau1, "tau2_cmd": cmd.tau2})
-        write(ch["reference"], ns, {
-            "seq": k, "t": t, "x1r": ref.x1r, "y1r": ref.y1r, "x2r": ref.x2r, "y2r": ref.y2r,
-            "x3r": ref.x3r, "y3r": ref.y3r, "theta_r": ref.theta, "phi1_r": ref.phi1_r,
-            "phi2_r": ref.phi2_r, "phi1_c": cmd.phi1_c, "theta_c": cmd.theta_c,
-            "x_mr": ref.x_m, "y_mr": ref.y_m})
-        write(ch["state"], ns, {
-            "seq": k, "t": t, "x": est.x, "y": est.y, "theta": est.theta, "P": list(est.P),
-            "v": est.v, "omega": est.omega, "gyro_bias": est.gyro_bias, "valid": est.valid,
-            "predict_only": est.predict_only})
-        write(ch["command"], ns, {
-            "seq": k, "t": t, "tau1_cmd": cmd.tau1, "tau2_cmd": cmd.tau2,
-            "tau1_sent": sent[0], "tau2_sent": sent[1], "saturated": cmd.saturated,
-            "controller": self.law.name})
+        row(ch["cycle"], ns, (
+            k, t, period * 1e6, lateness * 1e6, compute * 1e6, sensor_wait * 1e6,
+            latency * 1e6, missed > 0, missed, cmd.tau1, cmd.tau2))
+        row(ch["reference"], ns, (
+            k, t, ref.x1r, ref.y1r, ref.x2r, ref.y2r, ref.x3r, ref.y3r, ref.theta, ref.phi1_r,
+            ref.phi2_r, cmd.phi1_c, cmd.theta_c, ref.x_m, ref.y_m))
+        row(ch["state"], ns, (
+            k, t, est.x, est.y, est.theta, *est.P, est.v, est.omega, est.gyro_bias, est.valid,
+            est.predict_only))
+        row(ch["command"], ns, (
+            k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated))
         if cmd.diagnostics:
             write(ch["internal"], ns, {"seq": k, "t": t, "diagnostics": cmd.diagnostics})
         for inn in est.innovations:
@@ -573,9 +582,10 @@ class ControllerNode:
                 "S": list(inn.S), "nis": inn.nis, "accepted": inn.accepted})
         if k % FOXGLOVE_EVERY == 0:
             if est.valid:
-                write(ch["pose_est"], ns, pose_in_frame(ns, est.x, est.y, est.theta))
-                write(ch["tf"], ns, frame_transform(ns, est.x, est.y, est.theta))
-            write(ch["pose_ref"], ns, pose_in_frame(ns, ref.x_m, ref.y_m, ref.theta))
+                pose = planar_pose_values(ns, est.x, est.y, est.theta)
+                row(ch["pose_est"], ns, pose)
+                row(ch["tf"], ns, pose)
+            row(ch["pose_ref"], ns, planar_pose_values(ns, ref.x_m, ref.y_m, ref.theta))
 
     def _log_reference_path(self) -> None:
         total = self.cycles * self.period_s

@@ -392,6 +392,26 @@ def pose_in_frame(
     }
 
 
+#: Fields of a planar ``foxglove.PoseInFrame`` as a row (``LogWriter.row_channel``, with
+#: ``frame_id`` a constant); :func:`planar_pose_values` gives their values.
+POSE_ROW = ("timestamp.sec", "timestamp.nsec", "pose.position.x", "pose.position.y",
+            "pose.position.z", "pose.orientation.x", "pose.orientation.y",
+            "pose.orientation.z", "pose.orientation.w")
+#: Fields of a planar ``foxglove.FrameTransform`` as a row (the frame ids are constants), in
+#: the order of :data:`POSE_ROW`.
+TRANSFORM_ROW = ("timestamp.sec", "timestamp.nsec", "translation.x", "translation.y",
+                 "translation.z", "rotation.x", "rotation.y", "rotation.z", "rotation.w")
+
+
+def planar_pose_values(t_ns: int, x: float, y: float, theta: float
+                       ) -> tuple[int, int, float, float, float, float, float, float, float]:
+    """Return the values of a :data:`POSE_ROW` or :data:`TRANSFORM_ROW` row: the message of
+    :func:`pose_in_frame` or :func:`frame_transform` for the same arguments."""
+    stamp = timestamp(t_ns)
+    half = 0.5 * theta
+    return (stamp["sec"], stamp["nsec"], x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half))
+
+
 def frame_transform(
     t_ns: int,
     x: float,

@@ -6,12 +6,18 @@ processes:
 
 * :meth:`LogWriter.write` only appends ``(channel, log time, message)`` to a pending queue
   (a few hundred nanoseconds);
+* :meth:`LogWriter.write_row` is the cheaper form for a channel written every cycle: the
+  values, in the order given once to :meth:`LogWriter.row_channel`, are packed as binary
+  (one ``struct`` call) and the *sink* builds the JSON message from them;
 * :meth:`LogWriter.service`, called in the loop's idle time after the torques are sent,
   serialises pending messages to JSON (orjson, about 1.5 us each) and hands the bytes to the
-  *log sink* through a pipe, without blocking;
-* the log sink, a process forked when the file is opened, builds the MCAP records, closes
-  chunks, compresses them and writes the file, off the loop's process (a chunk close costs
-  0.25-4 ms: in the loop it was the p99 of the logging cost).
+  *log sink* through a pipe, without blocking, in batches (:data:`SEND_BYTES` or
+  :data:`SEND_INTERVAL_S`): one write per cycle cost the loop ~10 us and woke the sink each
+  time;
+* the log sink, a process forked when the file is opened and run at ``SCHED_IDLE`` (it never
+  takes a core from the loop), builds the MCAP records, closes chunks, compresses them and
+  writes the file, off the loop's process (a chunk close costs 0.25-4 ms: in the loop it was
+  the p99 of the logging cost).
 
 Chunks are closed every ``chunk_flush_s`` of *log* time or at :data:`CHUNK_BYTES`, whichever
 comes first, and the file is flushed to the OS after each chunk. The sink finishes the file
@@ -33,7 +39,7 @@ import signal
 import struct
 import time
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Self
@@ -60,6 +66,11 @@ LIBRARY = f"wmr-hil {LIBRARY_IDENTIFIER}"
 #: Capacity asked for the pipe to the sink [bytes] (Linux's default limit for
 #: ``F_SETPIPE_SZ``): about 0.25 s of a controller's 1 kHz stream if the sink falls behind.
 PIPE_BYTES = 1 << 20
+#: Serialised records are handed to the sink once this many are waiting [bytes] ...
+SEND_BYTES = 1 << 18
+#: ... or once this long has passed since the last hand-over [s]: what a SIGKILL can lose
+#: on top of the messages not yet serialised.
+SEND_INTERVAL_S = 0.2
 
 # Size of a Message record around its data: opcode, length, channel id, sequence,
 # log time, publish time [bytes].
@@ -76,7 +87,9 @@ _JSON_OPTIONS = orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY
 # Records on the pipe to the sink: opcode, channel or schema id, a value (a message's log
 # time [ns], a channel's schema id), payload length [bytes], then the payload.
 _PIPE_RECORD = struct.Struct("<BHqI")
-_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH = range(4)
+_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW = range(6)
+# struct codes of a row's JSON Schema types (little-endian, no padding)
+_ROW_CODES = {"integer": "q", "number": "d", "boolean": "?"}
 # The sink's answer to a flush request on the status pipe.
 _FLUSHED = b"F"
 
@@ -93,6 +106,107 @@ def encode_message(message: Mapping[str, Any]) -> bytes:
         If a value is not JSON-serialisable or a key is not a string.
     """
     return orjson.dumps(message, option=_JSON_OPTIONS)
+
+
+class _RowLayout:
+    """How the packed values of a row channel become its JSON message.
+
+    ``fields`` holds ``(path, count)`` pairs in value order: ``path`` the keys from the
+    message's top level down (``("diagnostics", "s1")``), ``count`` 0 for one value, ``n`` for
+    an array of ``n`` numbers. ``constants`` are top-level fields every message carries.
+    """
+
+    def __init__(self, fields: list[tuple[tuple[str, ...], int]], codes: str,
+                 constants: dict[str, Any]) -> None:
+        self.fields = fields
+        self.codes = codes
+        self.constants = constants
+        self.struct = struct.Struct("<" + codes)
+
+    @classmethod
+    def from_schema(cls, schema: Mapping[str, Any], names: Sequence[str],
+                    constants: Mapping[str, Any]) -> _RowLayout:
+        """Resolve dotted field ``names`` against a JSON Schema: integers are packed as int64,
+        numbers as float64 (NaN is written as null), booleans as bool, fixed-length number arrays as
+        that many float64.
+
+        Raises
+        ------
+        ValueError
+            If a name is unknown or repeated, a field cannot be packed (strings, open-length
+            arrays: pass them as ``constants``), or a required field is missing.
+        """
+        fields: list[tuple[tuple[str, ...], int]] = []
+        codes = ""
+        for name in names:
+            path = tuple(name.split("."))
+            node: Any = schema
+            for key in path:
+                extra = node.get("additionalProperties")
+                if key in node.get("properties", {}):
+                    node = node["properties"][key]
+                elif isinstance(extra, dict):
+                    node = extra
+                else:
+                    raise ValueError(f'Expected a field of schema "{schema.get("title")}", but '
+                                     f'got "{name}"')
+            kinds = node.get("type")
+            kinds = [k for k in ([kinds] if isinstance(kinds, str) else kinds or []) if k != "null"]
+            if kinds == ["array"] and node.get("minItems") is not None \
+                    and node.get("minItems") == node.get("maxItems"):
+                count = int(node["minItems"])
+                fields.append((path, count))
+                codes += "d" * count
+            elif len(kinds) == 1 and kinds[0] in _ROW_CODES:
+                fields.append((path, 0))
+                codes += _ROW_CODES[kinds[0]]
+            else:
+                raise ValueError(f'Expected a number, integer, boolean or fixed-length array '
+                                 f'for row field "{name}", but its type is {node.get("type")}; '
+                                 f'pass it as a constant')
+        paths = [path for path, _ in fields]
+        top = {path[0] for path in paths} | set(constants)
+        repeated = {".".join(p) for p in paths if paths.count(p) > 1}
+        repeated |= {path[0] for path in paths} & set(constants)
+        if repeated:
+            raise ValueError(f'Expected each field once, but got {", ".join(sorted(repeated))} '
+                             f"more than once")
+        missing = [key for key in schema.get("required", []) if key not in top]
+        if missing:
+            raise ValueError(f'Expected every field of "{schema.get("title")}", but '
+                             f'{", ".join(missing)} {"is" if len(missing) == 1 else "are"} '
+                             f"missing")
+        return cls(fields, codes, dict(constants))
+
+    def to_bytes(self) -> bytes:
+        """The layout as the sink receives it (JSON)."""
+        return orjson.dumps({"fields": [[list(path), count] for path, count in self.fields],
+                             "codes": self.codes, "constants": self.constants})
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> _RowLayout:
+        """Inverse of :meth:`to_bytes`."""
+        layout = orjson.loads(data)
+        return cls([(tuple(path), count) for path, count in layout["fields"]],
+                   layout["codes"], layout["constants"])
+
+    def message(self, payload: bytes) -> dict[str, Any]:
+        """The JSON message of one packed row."""
+        values = self.struct.unpack(payload)
+        message = dict(self.constants)
+        i = 0
+        for path, count in self.fields:
+            if count:
+                value: Any = list(values[i:i + count])
+                i += count
+            else:
+                value = values[i]
+                i += 1
+            target = message
+            for key in path[:-1]:
+                target = target.setdefault(key, {})
+            target[path[-1]] = value
+        return message
 
 
 class LogWriter:
@@ -148,9 +262,14 @@ class LogWriter:
                                     f"but got {key!r}: {value!r}")
             mcap.add_metadata(name, dict(data))
         stream.flush()
-        self._pending: deque[tuple[int, int, dict[str, Any]]] = deque()
+        # messages to serialise, and packed rows (bytes), in write order
+        self._pending: deque[tuple[int, int, dict[str, Any]] | bytes] = deque()
         self._out = bytearray()  # serialised records the pipe has not taken yet
         self._unsent = 0  # messages in self._out
+        self._last_send = 0.0  # perf_counter of the last hand-over to the sink
+        # row channel id -> (struct of the pipe record with the values, payload size, layout)
+        self._rows: dict[int, tuple[struct.Struct, int, bytes]] = {}
+        self._row_values: dict[int, int] = {}  # row channel id -> number of values
         self._channel_ids: dict[str, int] = {}
         self._channel_schemas: dict[int, str] = {}
         self._channel_topics: dict[int, str] = {}
@@ -232,6 +351,76 @@ class LogWriter:
         self._channel_topics[channel_id] = topic
         return channel_id
 
+    def row_channel(self, topic: str, fields: Sequence[str], *,
+                    constants: Mapping[str, Any] | None = None,
+                    schema_name: str | None = None) -> int:
+        """Register ``topic`` (as :meth:`channel`) for :meth:`write_row`; return its channel id.
+
+        Parameters
+        ----------
+        topic, schema_name
+            As for :meth:`channel`.
+        fields : sequence of str
+            The message's fields in the order :meth:`write_row` takes their values; a dotted
+            name for a field of a nested object (``"diagnostics.s1"``). Types come from the
+            schema; a fixed-length array of ``n`` numbers takes ``n`` values.
+        constants : mapping, optional
+            Fields that are the same in every message (strings, for one).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`channel`; if the fields do not cover the schema exactly once, or the
+            topic is already a row channel with another layout.
+        TypeError
+            If a constant is not JSON-serialisable.
+        """
+        channel_id = self.channel(topic, schema_name)
+        layout = _RowLayout.from_schema(SCHEMAS[self._channel_schemas[channel_id]].definition,
+                                        fields, constants or {})
+        data = layout.to_bytes()
+        known = self._rows.get(channel_id)
+        if known is not None:
+            if known[2] != data:
+                raise ValueError(f'Expected the row layout already registered for topic '
+                                 f'"{topic}", but got another one')
+            return channel_id
+        record = struct.Struct(_PIPE_RECORD.format + layout.codes)
+        self._rows[channel_id] = (record, layout.struct.size, data)
+        self._row_values[channel_id] = len(layout.codes)
+        self._queue_record(_OP_ROW_LAYOUT, channel_id, 0, data)
+        return channel_id
+
+    def write_row(self, channel_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+        """Queue one message of a row channel at ``log_time_ns`` [ns]: ``values`` in the
+        order of its fields (see :meth:`row_channel`).
+
+        Cheaper than :meth:`write` (one ``struct`` call; the sink builds the JSON), for
+        channels written every cycle.
+
+        Raises
+        ------
+        ValueError
+            If the log is closed or ``channel_id`` was not returned by :meth:`row_channel`.
+        TypeError
+            If a value does not fit its field (a string for a number, a float for an
+            integer) or their number is wrong; nothing is queued.
+        """
+        row = self._rows.get(channel_id)
+        if row is None or self._closed:
+            self._check_open()
+            raise ValueError(f"Expected a channel id from LogWriter.row_channel(), but got "
+                             f"{channel_id!r}")
+        record, size, _ = row
+        try:
+            self._pending.append(record.pack(_OP_ROW, channel_id, log_time_ns, size, *values))
+        except struct.error as error:
+            count = self._row_values[channel_id]
+            reason = (f"expected {count} values, got {len(values)}" if len(values) != count
+                      else str(error))
+            raise TypeError(f'Cannot pack the row on "{self._channel_topics[channel_id]}" at '
+                            f"log time {log_time_ns} ns: {reason}") from None
+
     def write(self, channel_id: int, log_time_ns: int, message: dict[str, Any]) -> None:
         """Queue ``message`` on ``channel_id`` at ``log_time_ns`` [ns] (also its publish time).
 
@@ -273,11 +462,14 @@ class LogWriter:
         pending = self._pending
         try:
             while pending:
-                self._serialise(*pending.popleft())
+                self._serialise(pending.popleft())
                 if time.perf_counter() >= deadline:
                     break
         finally:
-            self._send(block=False)
+            now = time.perf_counter()
+            if len(self._out) >= SEND_BYTES or now - self._last_send >= SEND_INTERVAL_S:
+                self._last_send = now
+                self._send(block=False)
 
     def flush(self) -> None:
         """Serialise everything pending; wait until the sink has closed the open chunk and
@@ -290,7 +482,7 @@ class LogWriter:
         """
         self._check_open()
         while self._pending:
-            self._serialise(*self._pending.popleft())
+            self._serialise(self._pending.popleft())
         self._queue_record(_OP_FLUSH, 0, 0, b"")
         self._send(block=True)
         if os.read(self._status, 1) != _FLUSHED:
@@ -317,7 +509,7 @@ class LogWriter:
         try:
             while self._pending:
                 try:
-                    self._serialise(*self._pending.popleft())
+                    self._serialise(self._pending.popleft())
                 except TypeError as error:
                     first_error = first_error or error
             with contextlib.suppress(LogFileError):  # a dead sink is reported below
@@ -349,7 +541,12 @@ class LogWriter:
         self._out += _PIPE_RECORD.pack(op, ident, log_time_ns, len(payload))
         self._out += payload
 
-    def _serialise(self, channel_id: int, log_time_ns: int, message: dict[str, Any]) -> None:
+    def _serialise(self, item: tuple[int, int, dict[str, Any]] | bytes) -> None:
+        if isinstance(item, bytes):  # a packed row: its pipe record is ready
+            self._out += item
+            self._unsent += 1
+            return
+        channel_id, log_time_ns, message = item
         try:
             data = encode_message(message)
         except TypeError as error:
@@ -416,6 +613,7 @@ class _LogSink:
         self._stream = stream
         self._chunk_flush_ns = chunk_flush_ns
         self._sequences: dict[int, int] = {}
+        self._layouts: dict[int, _RowLayout] = {}
         self._chunk_start_ns: int | None = None
         self._chunk_bytes = 0
 
@@ -445,20 +643,12 @@ class _LogSink:
         return 0
 
     def _apply(self, op: int, ident: int, value: int, payload: bytes, status: int) -> None:
-        if op == _OP_MESSAGE:
-            log_time_ns = value
-            if self._chunk_start_ns is None:
-                self._chunk_start_ns = log_time_ns
-            elif log_time_ns - self._chunk_start_ns >= self._chunk_flush_ns:
-                self._close_chunk()
-                self._chunk_start_ns = log_time_ns
-            sequence = self._sequences[ident]
-            self._sequences[ident] = sequence + 1
-            self._mcap.add_message(ident, log_time_ns, payload, log_time_ns,
-                                   sequence & 0xFFFFFFFF)
-            self._chunk_bytes += len(payload) + _MESSAGE_RECORD_OVERHEAD
-            if self._chunk_bytes >= CHUNK_BYTES:
-                self._close_chunk()
+        if op == _OP_ROW:
+            self._add_message(ident, value, encode_message(self._layouts[ident].message(payload)))
+        elif op == _OP_MESSAGE:
+            self._add_message(ident, value, payload)
+        elif op == _OP_ROW_LAYOUT:
+            self._layouts[ident] = _RowLayout.from_bytes(payload)
         elif op == _OP_SCHEMA:
             name, _, data = payload.partition(b"\0")
             if self._mcap.register_schema(name.decode(), SCHEMA_ENCODING, data) != ident:
@@ -475,6 +665,20 @@ class _LogSink:
             os.write(status, _FLUSHED)
         else:
             raise RuntimeError(f"unknown pipe record {op}")
+
+    def _add_message(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
+        if self._chunk_start_ns is None:
+            self._chunk_start_ns = log_time_ns
+        elif log_time_ns - self._chunk_start_ns >= self._chunk_flush_ns:
+            self._close_chunk()
+            self._chunk_start_ns = log_time_ns
+        sequence = self._sequences[channel_id]
+        self._sequences[channel_id] = sequence + 1
+        self._mcap.add_message(channel_id, log_time_ns, data, log_time_ns,
+                               sequence & 0xFFFFFFFF)
+        self._chunk_bytes += len(data) + _MESSAGE_RECORD_OVERHEAD
+        if self._chunk_bytes >= CHUNK_BYTES:
+            self._close_chunk()
 
     def _close_chunk(self) -> None:
         """Close the open chunk, if it holds messages, and flush the file to the OS.
@@ -495,7 +699,9 @@ def _detach_sink(keep: tuple[int, ...]) -> None:
     writer's sink must see its pipe close), points stdin/stdout/stderr at /dev/null (a
     parent waiting for its child's output must not wait for the sink), ignores SIGINT and
     SIGTERM (Ctrl-C reaches the whole process group; the writer's own stop closes the pipe),
-    and drops real-time scheduling and CPU pinning inherited from the loop.
+    and trades the loop's scheduling and CPU pinning for ``SCHED_IDLE`` on every CPU: the
+    sink runs only on a core nothing else wants, so it never delays the loop or the plant
+    (it needs a few percent of one core; a backlog waits in the pipe).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -511,7 +717,7 @@ def _detach_sink(keep: tuple[int, ...]) -> None:
         os.dup2(devnull, fd)
     os.close(devnull)
     with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     with contextlib.suppress(OSError, AttributeError):
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
     gc.enable()

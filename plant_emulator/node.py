@@ -56,7 +56,7 @@ class PlantNode:
         self.next_heartbeat = 0.0
         self.hb_counter = 0
         self.frames_by_reason: dict[str, int] = {}
-        self._ch_truth = log.channel("/plant/truth")
+        self._ch_truth = truth_channel(log, plant)
         self._ch_pose = log.channel("/pose/truth", "foxglove.PoseInFrame")
         self._ch_drives = log.channel("/drives/state")
         self._ch_reject = log.channel("/bus/rejections")
@@ -165,8 +165,7 @@ class PlantNode:
         t = seq * self.period_s
         log_ns = self.log_time_ns(seq)
         truth = self.plant.truth()
-        record = {"seq": seq, "t": t, "t_plant": self.plant.t, **truth}
-        self.log.write(self._ch_truth, log_ns, record)
+        write_truth(self.log, self._ch_truth, log_ns, seq, t, self.plant.t, truth)
         if seq % POSE_EVERY == 0:
             xm = truth["x1"] + 0.5 * (truth["x2"] - truth["x1"])
             ym = truth["y1"] + 0.5 * (truth["y2"] - truth["y1"])
@@ -228,6 +227,19 @@ class PlantNode:
                 self.log.service(0.0005)
             if stop_after_s is not None and self.plant.t >= stop_after_s:
                 return
+
+
+def truth_channel(log: LogWriter, plant: Plant) -> int:
+    """Register ``/plant/truth`` as a row channel: seq, t, t_plant, then the fields of
+    :meth:`Plant.truth` (always the same, in the same order); see :func:`write_truth`."""
+    return log.row_channel("/plant/truth", ("seq", "t", "t_plant", *plant.truth()))
+
+
+def write_truth(log: LogWriter, channel: int, log_ns: int, seq: int, t: float,
+                t_plant: float, truth: dict[str, float]) -> None:
+    """Log one ``/plant/truth``: cycle ``seq`` at control time ``t`` [s], plant time
+    ``t_plant`` [s], ``truth`` as :meth:`Plant.truth` returned it."""
+    log.write_row(channel, log_ns, (seq, t, t_plant, *truth.values()))
 
 
 def plant_log_path(folder: Path) -> Path:

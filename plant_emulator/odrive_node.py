@@ -48,7 +48,7 @@ from drivers.robot import DriveSpec
 from logs.frames import FrameLogger
 from logs.schemas import pose_in_frame
 from logs.writer import LogWriter
-from plant_emulator.node import plant_log_path
+from plant_emulator.node import plant_log_path, truth_channel, write_truth
 from plant_emulator.odrive import AxisConfig, ODriveAxis
 from plant_emulator.plant import Plant
 
@@ -137,7 +137,7 @@ class ODrivePlantNode:
         #: frames rejected, per reason (``unknown_id``, ``unknown_node``, ``wrong_dlc``)
         self.rejected: Counter[str] = Counter()
         self.t0 = 0.0
-        self._ch_truth = log.channel("/plant/truth")
+        self._ch_truth = truth_channel(log, plant)
         self._ch_pose = log.channel("/pose/truth", "foxglove.PoseInFrame")
         self._ch_drives = log.channel("/drives/state")
         self._ch_reject = log.channel("/bus/rejections")
@@ -187,7 +187,7 @@ class ODrivePlantNode:
             axis.measure(counts * self.rad_per_count, speed, applied[wheel])
             for msg in axis.poll(t):
                 self.bus.send(msg)
-        self.log.write(self._ch_truth, log_ns, {"seq": k, "t": t, "t_plant": plant.t, **truth})
+        write_truth(self.log, self._ch_truth, log_ns, k, t, plant.t, truth)
         if k % POSE_EVERY == 0:
             xm = 0.5 * (truth["x1"] + truth["x2"])
             ym = 0.5 * (truth["y1"] + truth["y2"])

@@ -27,14 +27,17 @@ import logs.writer
 from drivers.errors import WmrError
 from logs.reader import LogFileError, read_messages, read_topic_table, validate_log
 from logs.schemas import (
+    POSE_ROW,
     SCHEMAS,
     TOPICS,
+    TRANSFORM_ROW,
     frame_transform,
     line_strip_scene,
     log_message,
+    planar_pose_values,
     pose_in_frame,
 )
-from logs.writer import CHUNK_BYTES, LogWriter, encode_message, recover
+from logs.writer import CHUNK_BYTES, SEND_INTERVAL_S, LogWriter, encode_message, recover
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "logs" / "schemas"
 
@@ -250,6 +253,86 @@ def test_same_writes_give_byte_identical_files_whatever_the_service_budget(
     assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
 
 
+def row_form(message: dict[str, Any]) -> tuple[tuple[str, ...], tuple[Any, ...],
+                                              dict[str, Any]]:
+    """A message as row fields (dotted for nested objects), values and constants."""
+    fields: list[str] = []
+    values: list[Any] = []
+    constants: dict[str, Any] = {}
+    for key, value in message.items():
+        if isinstance(value, str):
+            constants[key] = value
+        elif isinstance(value, dict):
+            fields += [f"{key}.{inner}" for inner in value]
+            values += value.values()
+        else:
+            fields.append(key)
+            values += value if isinstance(value, list) else [value]
+    return tuple(fields), tuple(values), constants
+
+
+# topics whose every field is a number, an integer, a boolean, a fixed-length array, an
+# object of numbers, or a constant string
+ROW_TOPICS = ["/plant/truth", "/control/cycle", "/control/reference", "/control/command",
+              "/control/internal", "/estimator/state", "/drives/state", "/bus/heartbeat"]
+
+
+def test_rows_give_the_same_bytes_as_the_messages_they_stand_for(tmp_path: Path) -> None:
+    with LogWriter(tmp_path / "dicts.mcap") as dicts, LogWriter(tmp_path / "rows.mcap") as rows:
+        for seq in range(300):
+            for topic in ROW_TOPICS:
+                message = sample_messages(seq)[topic]
+                fields, values, constants = row_form(message)
+                dicts.write(dicts.channel(topic), seq * 1_000_000, message)
+                channel = rows.row_channel(topic, fields, constants=constants)
+                rows.write_row(channel, seq * 1_000_000, values)
+            rows.service(1.0)
+            dicts.service(1.0)
+    assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "dicts.mcap").read_bytes()
+    validate_log(tmp_path / "rows.mcap")
+
+
+def test_planar_pose_rows_are_the_foxglove_messages_of_the_helpers(tmp_path: Path) -> None:
+    t_ns, x, y, theta = 2_500_000_001, 1.0, -2.0, 2.5
+    with LogWriter(tmp_path / "rows.mcap") as rows, LogWriter(tmp_path / "dicts.mcap") as dicts:
+        for topic, fields, constants, message in (
+                ("/pose/estimate", POSE_ROW, {"frame_id": "world"},
+                 pose_in_frame(t_ns, x, y, theta)),
+                ("/tf", TRANSFORM_ROW, {"parent_frame_id": "world", "child_frame_id": "base_link"},
+                 frame_transform(t_ns, x, y, theta))):
+            rows.write_row(rows.row_channel(topic, fields, constants=constants), t_ns,
+                           planar_pose_values(t_ns, x, y, theta))
+            dicts.write(dicts.channel(topic), t_ns, message)
+    assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "dicts.mcap").read_bytes()
+
+
+def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
+    fields, values, constants = row_form(sample_messages(0)["/control/command"])
+    with LogWriter(tmp_path / "run.mcap") as writer:
+        with pytest.raises(ValueError, match="tau2_sent is missing"):
+            writer.row_channel("/control/command", fields[:5] + fields[6:],
+                               constants=constants)
+        with pytest.raises(ValueError, match="pass it as a constant"):
+            writer.row_channel("/control/command", (*fields, "controller"))
+        with pytest.raises(ValueError, match="seq more than once"):
+            writer.row_channel("/control/command", (*fields, "seq"), constants=constants)
+        with pytest.raises(ValueError, match='got "bogus"'):
+            writer.row_channel("/control/command", (*fields, "bogus"), constants=constants)
+        with pytest.raises(ValueError, match="variable|fixed-length"):
+            writer.row_channel("/estimator/innovation", ("seq", "t", "sensor", "innovation"))
+        channel = writer.row_channel("/control/command", fields, constants=constants)
+        assert writer.row_channel("/control/command", fields, constants=constants) == channel
+        with pytest.raises(ValueError, match="another one"):
+            writer.row_channel("/control/command", fields, constants={"controller": "x"})
+        with pytest.raises(TypeError, match="expected 7 values, got 6"):
+            writer.write_row(channel, 0, values[:-1])
+        with pytest.raises(TypeError, match='on "/control/command".*not an integer'):
+            writer.write_row(channel, 0, (0.5, *values[1:]))
+        with pytest.raises(ValueError, match="row_channel"):
+            writer.write_row(writer.channel("/bus/heartbeat"), 0, values)
+        assert writer.backlog == 0  # nothing refused was queued
+
+
 def test_write_only_queues_and_service_serialises(tmp_path: Path) -> None:
     with LogWriter(tmp_path / "run.mcap") as writer:
         channel = writer.channel("/bus/heartbeat")
@@ -462,7 +545,9 @@ def test_a_killed_writer_s_sink_finishes_the_file_with_all_it_was_given(
         seqs = [json.loads(message.data)["seq"] for _, _, message in reader.iter_messages()]
     assert seqs == list(range(len(seqs)))
     assert summary.statistics.message_count == len(seqs)
-    assert seqs[-1] >= last_seq - 1  # at most the cycle being serialised when it died
+    # lost: what the writer had not handed to the sink yet, at most SEND_INTERVAL_S of it
+    # (the child prints every 10th seq)
+    assert last_seq - seqs[-1] <= SEND_INTERVAL_S * 1000 + 10
 
 
 def test_a_dead_sink_is_a_one_line_log_file_error_not_a_hang(tmp_path: Path) -> None:
