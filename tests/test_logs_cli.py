@@ -31,6 +31,7 @@ from logs.schemas import SCHEMAS, TOPICS
 from logs.summary import RunLogs, frame_bits, settle_time, summarize_run
 from logs.writer import LogWriter
 from tests.conftest import free_port
+from tests.vcan import harness
 
 REPO = Path(__file__).resolve().parents[1]
 DBC = REPO / "drivers" / "wmr.dbc"
@@ -308,9 +309,13 @@ def test_export_candump_is_read_back_by_python_can_and_decodes_with_the_dbc(
         assert times == sorted(times)
 
 
-@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils is not installed")
 def test_export_candump_is_read_by_can_utils(run_folder: Path, tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
+    if shutil.which("log2asc") is None:  # can-utils comes with the vcan guest's host tools
+        try:
+            harness.ensure_packages()
+        except harness.GuestUnavailableError as error:
+            pytest.skip(f"can-utils is not installed: {error}")
     wmr_logs(capsys, "export", run_folder, "--candump", tmp_path / "dump.log")
     frames = sum(1 for _ in read_messages(run_folder / "plant.mcap", ["/can/frames"]))
     subprocess.run(["log2asc", "-I", str(tmp_path / "dump.plant.log"), "-O",
