@@ -52,8 +52,10 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, obje
            str(duration), "--config", str(config), "--bus-kwargs", f"port={free_port()}",
            "--out", str(out), *extra]
     result = subprocess.run(cmd, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise SystemExit(f"run at {rate} Hz failed: {result.stderr.strip()}")
+    if result.returncode != 0:  # a row of its own: the other rates are still measured
+        errors = [line for line in result.stderr.splitlines() if "error" in line]
+        return {"rate": rate, "floor": floor, "duration": duration, "folder": str(out),
+                "failed": (errors or result.stderr.strip().splitlines() or ["?"])[-1]}
     summary = summarize_run(out)
     run = json.loads((out / "run.json").read_text())
     timing = summary["timing"]
@@ -81,12 +83,20 @@ def format_table(rows: list[dict[str, object]]) -> str:
             "log sinks' CPU controller / plant |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for r in rows:
+        if "failed" in r:
+            f = r["floor"]
+            lines.append(
+                f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / "  # type: ignore[index]
+                f"{f['lateness_p99_us']:.0f} / {f['lateness_p999_us']:.0f} / "  # type: ignore[index]
+                f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |")  # type: ignore[index]
+            continue
         f, t = r["floor"], r["timing"]  # type: ignore[index]
         c, p = r["controller"], r["plant"]  # type: ignore[index]
         dur = float(r["duration"])  # type: ignore[arg-type]
         lc, lu = r["log_cost"], r["log_cpu"]  # type: ignore[index]
         sc, sp = r["sinks"]  # type: ignore[misc]
-        ratio = t["lateness_p99_us"] / max(f["lateness_p99_us"], 1e-9)
+        # a floor p99 under 1 µs counts as 1 µs (the ratio would say nothing)
+        ratio = t["lateness_p99_us"] / max(f["lateness_p99_us"], 1.0)
         lines.append(
             f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / {f['lateness_p99_us']:.0f} / "
             f"{f['lateness_p999_us']:.0f} / {f['lateness_max_us']:.0f} | "
