@@ -46,6 +46,7 @@ from __future__ import annotations
 import collections
 import itertools
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -67,8 +68,6 @@ _OMEGA_INITIAL_VARIANCE = 1.0
 #: Floor of every measurement standard deviation (m, rad, rad/s): an exact sensor (spec 0)
 #: still gives an invertible S.
 _MIN_STD = 1.0e-6
-
-_H_POSE = np.eye(3, 5)
 
 
 @dataclass(frozen=True)
@@ -212,12 +211,64 @@ def update_gyro_joseph(
     return x_post, P_post
 
 
-def _h_pose_jacobian(x: np.ndarray) -> np.ndarray:
-    return _H_POSE
+def update_pose_joseph(
+    x: Sequence[float], P: Sequence[float], z: tuple[float, float, float],
+    R: tuple[float, float, float],
+) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, float, float],
+           tuple[float, ...], float]:
+    """Return the posterior of one pose fix, its innovation, S and NIS, in plain floats.
 
+    The same update as :meth:`filterpy.kalman.ExtendedKalmanFilter.update` with
+    ``H = [I3 | 0]`` (``h(x) = (x, y, theta)``) and the heading residual wrapped
+    (:func:`pose_residual`): with ``h = P Hᵀ`` (5 x 3), ``S = H P Hᵀ + R`` and ``K = h S⁻¹``,
+    the Joseph form expands to ``P - K hᵀ - h Kᵀ + K S Kᵀ``. filterpy's numpy update took
+    ~130 µs of a real-time cycle; this takes a fraction (the tests compare the two).
 
-def _h_pose(x: np.ndarray) -> np.ndarray:
-    return x[:3]
+    Parameters
+    ----------
+    x : sequence of 5 float
+        Prior state (x [m], y [m], theta [rad], omega [rad/s], b_g [rad/s]).
+    P : sequence of 25 float
+        Prior covariance, row-major 5 x 5, symmetric.
+    z : tuple of 3 float
+        The fix (x [m], y [m], theta [rad]).
+    R : tuple of 3 float
+        Its noise variances (diagonal) [m², m², rad²].
+
+    Returns
+    -------
+    x, P, y, S, nis
+        Posterior state and covariance (row-major, exactly symmetric), the innovation
+        ``z - h(x)``, its covariance (row-major 3 x 3) and ``yᵀ S⁻¹ y``.
+    """
+    h = [P[5 * r:5 * r + 3] for r in range(5)]  # P Hᵀ: the first three columns
+    s00, s01, s02 = P[0] + R[0], P[1], P[2]
+    s11, s12, s22 = P[6] + R[1], P[7], P[12] + R[2]
+    a00, a01, a02 = s11 * s22 - s12 * s12, s02 * s12 - s01 * s22, s01 * s12 - s02 * s11
+    a11, a12, a22 = s00 * s22 - s02 * s02, s01 * s02 - s00 * s12, s00 * s11 - s01 * s01
+    det = s00 * a00 + s01 * a01 + s02 * a02
+    i00, i01, i02, i11, i12, i22 = (a00 / det, a01 / det, a02 / det, a11 / det, a12 / det,
+                                    a22 / det)  # S⁻¹ (adjugate over determinant)
+    y = (z[0] - x[0], z[1] - x[1], wrap_angle(z[2] - x[2]))
+    K = [(h0 * i00 + h1 * i01 + h2 * i02, h0 * i01 + h1 * i11 + h2 * i12,
+          h0 * i02 + h1 * i12 + h2 * i22) for h0, h1, h2 in h]
+    KS = [(k0 * s00 + k1 * s01 + k2 * s02, k0 * s01 + k1 * s11 + k2 * s12,
+           k0 * s02 + k1 * s12 + k2 * s22) for k0, k1, k2 in K]
+    x_post = tuple(x[r] + K[r][0] * y[0] + K[r][1] * y[1] + K[r][2] * y[2] for r in range(5))
+    post = [0.0] * 25
+    for r in range(5):
+        kr, hr, ksr = K[r], h[r], KS[r]
+        for c in range(r, 5):
+            kc, hc = K[c], h[c]
+            value = (P[5 * r + c] - (kr[0] * hc[0] + kr[1] * hc[1] + kr[2] * hc[2])
+                     - (hr[0] * kc[0] + hr[1] * kc[1] + hr[2] * kc[2])
+                     + (ksr[0] * kc[0] + ksr[1] * kc[1] + ksr[2] * kc[2]))
+            post[5 * r + c] = post[5 * c + r] = value
+    siy = (i00 * y[0] + i01 * y[1] + i02 * y[2], i01 * y[0] + i11 * y[1] + i12 * y[2],
+           i02 * y[0] + i12 * y[1] + i22 * y[2])
+    nis = y[0] * siy[0] + y[1] * siy[1] + y[2] * siy[2]
+    S = (s00, s01, s02, P[5], s11, s12, P[10], P[11], s22)
+    return x_post, tuple(post), y, S, nis
 
 
 class _Cycle:
@@ -250,12 +301,12 @@ class PoseEKF:
     """Extended Kalman filter of the axle-midpoint pose, with delayed-fix re-propagation.
 
     Built on :class:`filterpy.kalman.ExtendedKalmanFilter` (attribute :attr:`kf`), whose
-    ``x``, ``P``, ``R``, ``H``, ``K``, ``y``, ``S`` keep their meaning: every pose fix is
-    filterpy's Joseph-form ``update``. The 1 kHz part, the prediction (linear in the noise of
-    the wheel increments) and the scalar gyro update (:func:`update_gyro_joseph`, the same
-    Joseph form written out), is computed in plain floats, live and in the re-propagation
-    after a delayed fix alike: numpy's per-call overhead on 5 x 5 arrays would dominate it.
-    The tests compare both with filterpy (state to 1e-12, P to 1e-9 relative).
+    ``x``, ``P``, ``R``, ``H``, ``K``, ``y``, ``S`` keep their meaning. The prediction (linear
+    in the noise of the wheel increments), the scalar gyro update (:func:`update_gyro_joseph`)
+    and the pose fix update (:func:`update_pose_joseph`), filterpy's Joseph-form ``update``
+    written out, are computed in plain floats, live and in the re-propagation after a delayed
+    fix alike: numpy's per-call overhead on 5 x 5 arrays would dominate them. The tests
+    compare them with filterpy (state to 1e-12, P to 1e-9 relative).
 
     One control cycle, split so that the torque does not wait for a fix::
 
@@ -358,6 +409,7 @@ class PoseEKF:
         var_xy = max(pose.sigma_xy_m, _MIN_STD) ** 2 + 0.5 * nominal.r**2 * var_count
         var_theta = max(pose.sigma_theta_rad, _MIN_STD) ** 2 + 2.0 * self._k**2 * var_count
         self._R_pose = np.diag([var_xy, var_xy, var_theta])
+        self._R_pose_diag = (var_xy, var_xy, var_theta)
         self._var_bias_initial = gyro.bias_initial**2
         self.gate = {
             "gyro": float(chi2.ppf(gate_probability, 1)),
@@ -369,6 +421,9 @@ class PoseEKF:
         self.rejected: collections.Counter[str] = collections.Counter()
         self.resets = 0
         self._history: collections.deque[_Cycle] = collections.deque(maxlen=history)
+        # seq of the last entry still current after a delayed fix whose re-propagation is not
+        # finished (apply_fixes with a budget); None when every entry is current
+        self._stale_seq: int | None = None
         self._valid = False
         self._last_seq: int | None = None
         self._last_wheel: tuple[float, float] | None = None
@@ -393,8 +448,7 @@ class PoseEKF:
     @property
     def kf(self) -> ExtendedKalmanFilter:
         """The filterpy filter, for inspection: ``kf.x`` numpy.array(5,) and ``kf.P``
-        numpy.array(5, 5) of the current cycle, ``kf.y``, ``kf.S``, ``kf.K`` of the last pose
-        fix (writing to it does not change the filter)."""
+        numpy.array(5, 5) of the current cycle (writing to it does not change the filter)."""
         last = self._history[-1] if self._history else None
         if last is not None and last.x is not None and last.P is not None:
             self._load(last.x, last.P)
@@ -439,6 +493,9 @@ class PoseEKF:
             raise ValueError(
                 f'Expected "seq" greater than the last seq {self._last_seq}, but got {seq}'
             )
+        if (self._stale_seq is not None and len(self._history) == self._history.maxlen
+                and self._history[0].seq >= self._stale_seq):
+            self._catch_up(None)  # the last current entry would leave the ring buffer
         innovations: list[Innovation] = []
         dphi: tuple[float, float] | None = None
         interval_cycles = 0  # length of the odometry interval ending now
@@ -475,9 +532,16 @@ class PoseEKF:
         self._last_seq = seq
         if fixes:
             innovations.extend(self._apply_fixes(seq, fixes))
+            self._catch_up(None)
         return self._estimate(tuple(innovations))
 
-    def apply_fixes(self, fixes: Sequence[PoseFix]) -> Estimate:
+    @property
+    def catching_up(self) -> bool:
+        """Whether a delayed fix is applied but not yet re-propagated to the current cycle
+        (see :meth:`apply_fixes`)."""
+        return self._stale_seq is not None
+
+    def apply_fixes(self, fixes: Sequence[PoseFix], budget_s: float | None = None) -> Estimate:
         """Apply delayed pose fixes at their sample cycles and re-propagate to the current one.
 
         No prediction is made: the current cycle is the one of the last :meth:`step`, whose
@@ -486,19 +550,30 @@ class PoseEKF:
         the post-fix state, so ``step(seq, w, g); apply_fixes(f)`` gives the same filter as
         ``step(seq, w, g, f)``.
 
+        With ``budget_s``, the re-propagation stops after about that long and the next calls
+        (``fixes`` empty or not) continue it, while :meth:`step` goes on from the current
+        cycle's pre-fix estimate (:attr:`catching_up` is True meanwhile). A fix sampled 30
+        cycles ago costs 30 replayed cycles, which can take a real-time cycle's whole slack:
+        this spreads them over the next few cycles. Once caught up the filter is the same as
+        with ``budget_s=None``, except for gyro readings gated in the meantime against the
+        pre-fix prior.
+
         Parameters
         ----------
         fixes : sequence of PoseFix
             Fixes that arrived since the last call; each is applied at its ``sample_seq``.
             Rejected and counted (:attr:`rejected`) when its quality is 0, it was sampled after
             the current cycle or before the ring buffer; gated on its NIS otherwise.
+        budget_s : float, optional
+            Time for re-propagation [s] (at least one cycle is replayed); None: all of it.
 
         Returns
         -------
         Estimate
-            The post-fix pose at the current cycle (``seq`` and ``predict_only`` of the last
-            :meth:`step`); ``innovations`` holds one :class:`Innovation` per fix that was
-            gated (accepted or not), in sample order, and nothing else.
+            The pose at the current cycle (``seq`` and ``predict_only`` of the last
+            :meth:`step`), post-fix unless still :attr:`catching_up`; ``innovations`` holds
+            one :class:`Innovation` per fix that was gated (accepted or not), in sample
+            order, and nothing else.
 
         Raises
         ------
@@ -507,7 +582,12 @@ class PoseEKF:
         """
         if self._last_seq is None:
             raise RuntimeError("apply_fixes() needs a current cycle: call step() first")
-        return self._estimate(tuple(self._apply_fixes(self._last_seq, fixes)))
+        initialised = self._valid
+        innovations = self._apply_fixes(self._last_seq, fixes)
+        # the fix that initialises the filter is re-propagated at once: the cycles after it
+        # have no prior to gate their gyro readings against until then
+        self._catch_up(budget_s if initialised else None)
+        return self._estimate(tuple(innovations))
 
     # -- measurements of this cycle -------------------------------------------------------
 
@@ -635,22 +715,23 @@ class PoseEKF:
         return Innovation("gyro", (y,), (S,), nis, accepted)
 
     def _update_pose(self, fix: PoseFix) -> Innovation:
-        """Gate and apply one pose fix with filterpy's update (heading residual wrapped);
-        undo it when its NIS is above the gate."""
+        """Gate one pose fix against ``kf.x``, ``kf.P``; apply it (:func:`update_pose_joseph`)
+        when its NIS is within the gate."""
         kf = self._kf
-        x_saved, P_saved = kf.x, kf.P
-        self._apply_pose(fix)
-        nis = float(kf.y @ kf.SI @ kf.y)
+        x, P, y, S, nis = update_pose_joseph(kf.x.tolist(), kf.P.ravel().tolist(),
+                                             (fix.x, fix.y, fix.theta), self._R_pose_diag)
         accepted = nis <= self.gate["pose"]
-        if not accepted:
-            kf.x, kf.P = x_saved, P_saved
+        if accepted:
+            self._load(x, P)
+        else:
             self.rejected["pose"] += 1
-        return Innovation("pose", tuple(kf.y.tolist()), tuple(kf.S.ravel().tolist()), nis,
-                          accepted)
+        return Innovation("pose", y, S, nis, accepted)
 
     def _apply_pose(self, fix: PoseFix) -> None:
-        z = np.array([fix.x, fix.y, fix.theta])
-        self._kf.update(z, _h_pose_jacobian, _h_pose, R=self._R_pose, residual=pose_residual)
+        """Apply one pose fix to ``kf.x``, ``kf.P`` without gating (re-propagation)."""
+        x, P, _, _, _ = update_pose_joseph(self._kf.x.tolist(), self._kf.P.ravel().tolist(),
+                                           (fix.x, fix.y, fix.theta), self._R_pose_diag)
+        self._load(x, P)
 
     def _reset_pose(self, fix: PoseFix) -> None:
         """Put the pose at ``fix`` (heading on the branch nearest the estimate), P pose = R."""
@@ -676,10 +757,12 @@ class PoseEKF:
     # -- delayed fixes ---------------------------------------------------------------------
 
     def _apply_fixes(self, seq: int, fixes: Sequence[PoseFix]) -> list[Innovation]:
-        """Apply each fix at its sample cycle, in sample order, then re-propagate to ``seq``."""
+        """Apply each fix at its sample cycle, in sample order; mark the entries after the
+        first fix's cycle stale (:meth:`_catch_up` re-propagates them)."""
         innovations: list[Innovation] = []
         oldest = self._history[0].seq
-        dirty: int | None = None  # index of the first entry whose successors are stale
+        # index of the last current entry: its successors are stale
+        dirty = None if self._stale_seq is None else self._index_at(self._stale_seq)
         for fix in sorted(fixes, key=lambda f: f.sample_seq):
             if fix.quality == 0:
                 self.rejected["pose_quality"] += 1
@@ -691,7 +774,7 @@ class PoseEKF:
                 self.rejected["pose_stale"] += 1
                 continue
             index = self._index_at(fix.sample_seq)
-            if dirty is not None:
+            if dirty is not None and dirty < index:
                 self._repropagate(dirty, index)
             cycle = self._history[index]
             if cycle.x is None or cycle.P is None:
@@ -713,9 +796,19 @@ class PoseEKF:
                         cycle.fixes.append((fix, True))
             self._store(cycle)
             dirty = index
-        if dirty is not None:
-            self._repropagate(dirty, len(self._history) - 1)
+        if dirty is not None and dirty < len(self._history) - 1:
+            self._stale_seq = self._history[dirty].seq
         return innovations
+
+    def _catch_up(self, budget_s: float | None) -> None:
+        """Re-propagate the stale entries for about ``budget_s`` [s] (None: all of them)."""
+        if self._stale_seq is None:
+            return
+        deadline = None if budget_s is None else time.perf_counter() + budget_s
+        reached = self._repropagate(self._index_at(self._stale_seq), len(self._history) - 1,
+                                    deadline)
+        self._stale_seq = (None if reached == len(self._history) - 1
+                           else self._history[reached].seq)
 
     def _gated_fixes_agree(self) -> bool:
         """Return True when more than :data:`POSE_RESET_AFTER` fixes in a row were gated out
@@ -742,8 +835,10 @@ class PoseEKF:
                 return index
         raise AssertionError("sample_seq before the ring buffer")  # checked by the caller
 
-    def _repropagate(self, start: int, stop: int) -> None:
-        """Recompute entries start+1 .. stop from entry ``start`` with their stored inputs.
+    def _repropagate(self, start: int, stop: int, deadline: float | None = None) -> int:
+        """Recompute entries start+1 .. stop from entry ``start`` with their stored inputs;
+        stop early, after at least one entry, once ``perf_counter()`` passes ``deadline``.
+        Return the index of the last entry recomputed (``start`` if none was to do).
 
         Predictions and accepted gyro measurements are replayed in floats
         (:meth:`_predict`, :func:`update_gyro_joseph`); fixes stored at a replayed cycle go
@@ -752,6 +847,7 @@ class PoseEKF:
         previous = self._history[start]
         x, P = previous.x, previous.P
         predict, update, R = self._predict, update_gyro_joseph, self._R_gyro_var
+        index = start
         for cycle in itertools.islice(self._history, start + 1, stop + 1):
             if x is not None and P is not None:
                 x, P = predict(x, P, cycle.dt, cycle.dphi, cycle.U)
@@ -762,6 +858,10 @@ class PoseEKF:
                 x, P = cycle.x, cycle.P
             else:
                 cycle.x, cycle.P = x, P
+            index += 1
+            if deadline is not None and time.perf_counter() >= deadline:
+                break
+        return index
 
     def _replay_fixes(
         self, cycle: _Cycle, x: tuple[float, ...] | None, P: tuple[float, ...] | None

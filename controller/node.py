@@ -62,6 +62,9 @@ SENSOR_NODES = (int(NodeId.IMU), int(NodeId.POSE_SENSOR))
 MAX_LOG_BACKLOG = 20000
 #: heartbeat period of the controller node [s]
 HEARTBEAT_S = 0.1
+#: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
+#: (a fix 30 ms old replays 30 cycles, ~0.2-0.5 ms: alone it made the cycle overrun)
+FIX_BUDGET_S = 50e-6
 #: Foxglove pose/tf messages are written every this many cycles (the per-cycle topics have all)
 FOXGLOVE_EVERY = 10
 
@@ -403,8 +406,11 @@ class ControllerNode:
             cmd = self._command(wheels, angles, est, ref)
             sent = self.drives.command(cmd.tau1, cmd.tau2)
             t_done = time.perf_counter()
-            if self.fixes:  # delayed pose fixes: absorbed after the torques are out
-                post = self.estimator.apply_fixes(self.fixes)
+            if self.fixes or self.estimator.catching_up:
+                # delayed pose fixes: absorbed after the torques are out, the re-propagation
+                # spread over the next cycles in real time (lock-step: all of it now)
+                post = self.estimator.apply_fixes(
+                    self.fixes, None if self.lockstep else FIX_BUDGET_S)
                 self.fixes = []
                 est = dataclasses.replace(post, innovations=est.innovations + post.innovations)
             nxt = k + 1 if self.lockstep else self.clock.next_slot(k, time.perf_counter())

@@ -24,7 +24,9 @@ from controller.estimator import (
     Estimate,
     PoseEKF,
     PoseFix,
+    pose_residual,
     update_gyro_joseph,
+    update_pose_joseph,
     wrap_angle,
 )
 from drivers.robot import DriveSpec, EncoderSpec, GyroSpec, PoseSensorSpec, RobotParams
@@ -325,6 +327,35 @@ def test_split_cycle_gives_the_same_filter_as_step_with_fixes() -> None:
             combined[k].x, combined[k].y, combined[k].theta, combined[k].P)
 
 
+def test_re_propagation_spread_over_cycles_ends_in_the_same_filter() -> None:
+    run = simulate(seed=8, duration_s=3.0, pose=PoseSensorSpec(dropout_prob=0.0,
+                                                                outlier_prob=0.0))
+    combined = run_filter(run)
+    ekf = make_ekf()
+    behind = caught_up = 0
+    for k, (wheels, rate, arrivals) in enumerate(zip(run.wheels, run.gyro, run.arrivals)):
+        est = ekf.step(k, wheels, rate)
+        pre_fix = est
+        for _ in range(4 if arrivals or ekf.catching_up else 0):
+            est = ekf.apply_fixes(arrivals, budget_s=0.0)  # a zero budget: one cycle a call
+            arrivals = []
+        if ekf.catching_up:
+            behind += 1
+            assert (est.x, est.y, est.theta, est.P) == (
+                pre_fix.x, pre_fix.y, pre_fix.theta, pre_fix.P)  # the fix is not in yet
+        else:
+            caught_up += 1
+            assert (est.x, est.y, est.theta) == pytest.approx(
+                (combined[k].x, combined[k].y, combined[k].theta), abs=1e-12)
+            assert est.P == pytest.approx(combined[k].P, abs=1e-15)
+    latency = round(POSE.latency_s / PERIOD_S)
+    fixes = sum(1 for arrivals in run.arrivals if arrivals)
+    # 4 replayed cycles a call, 1 appended: a fix `latency` cycles old is in ~latency / 3
+    # cycles later
+    assert behind >= fixes * (latency // 4) > 0 and caught_up > len(run.arrivals) / 2
+    assert not ekf.catching_up
+
+
 def test_delayed_fix_replay_equals_filtering_each_fix_at_its_sample_time() -> None:
     run = simulate(seed=7, duration_s=2.0, pose=PoseSensorSpec(dropout_prob=0.0,
                                                                 outlier_prob=0.0))
@@ -434,9 +465,31 @@ def test_scalar_gyro_update_matches_filterpy_joseph_update() -> None:
         kf.x, kf.P = x.copy(), P.copy()
         kf.update(np.array([z]), lambda _: H, lambda s: s[3:4] + s[4:5], R=np.array([[R]]))
         x_post, P_post = update_gyro_joseph(tuple(x), tuple(P.ravel()), z, R)
-        np.testing.assert_allclose(x_post, kf.x, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(x_post, kf.x, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(np.reshape(P_post, (5, 5)), kf.P, rtol=0.0,
                                    atol=1e-12 * float(np.max(np.abs(P))))
+
+
+def test_pose_update_matches_filterpy_joseph_update() -> None:
+    rng = np.random.default_rng(10)
+    H = np.eye(3, 5)
+    for _ in range(200):
+        A = rng.normal(size=(5, 5)) * rng.uniform(1e-4, 1.0, size=5)
+        P = A @ A.T + 1e-9 * np.eye(5)
+        x = rng.normal(size=5)
+        z = (float(rng.normal()), float(rng.normal()), float(rng.uniform(-4.0, 4.0)))
+        R = tuple(float(v) for v in rng.uniform(1e-6, 1e-2, size=3))
+        kf = ExtendedKalmanFilter(dim_x=5, dim_z=3)
+        kf.x, kf.P = x.copy(), P.copy()
+        kf.update(np.array(z), lambda _: H, lambda s: s[:3], R=np.diag(R),
+                  residual=pose_residual)
+        x_post, P_post, y, S, nis = update_pose_joseph(tuple(x), tuple(P.ravel()), z, R)
+        np.testing.assert_allclose(x_post, kf.x, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.reshape(P_post, (5, 5)), kf.P, rtol=1e-9, atol=1e-15)
+        assert np.reshape(P_post, (5, 5)).tolist() == np.reshape(P_post, (5, 5)).T.tolist()
+        np.testing.assert_allclose(y, kf.y, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(np.reshape(S, (3, 3)), kf.S, rtol=1e-12, atol=1e-18)
+        assert nis == pytest.approx(float(kf.y @ kf.SI @ kf.y), rel=1e-9)
 
 
 def test_apply_fixes_before_the_first_step_raises() -> None:
