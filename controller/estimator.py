@@ -717,9 +717,7 @@ class PoseEKF:
     def _update_pose(self, fix: PoseFix) -> Innovation:
         """Gate one pose fix against ``kf.x``, ``kf.P``; apply it (:func:`update_pose_joseph`)
         when its NIS is within the gate."""
-        kf = self._kf
-        x, P, y, S, nis = update_pose_joseph(kf.x.tolist(), kf.P.ravel().tolist(),
-                                             (fix.x, fix.y, fix.theta), self._R_pose_diag)
+        x, P, y, S, nis = self._pose_posterior(fix)
         accepted = nis <= self.gate["pose"]
         if accepted:
             self._load(x, P)
@@ -729,9 +727,15 @@ class PoseEKF:
 
     def _apply_pose(self, fix: PoseFix) -> None:
         """Apply one pose fix to ``kf.x``, ``kf.P`` without gating (re-propagation)."""
-        x, P, _, _, _ = update_pose_joseph(self._kf.x.tolist(), self._kf.P.ravel().tolist(),
-                                           (fix.x, fix.y, fix.theta), self._R_pose_diag)
+        x, P, _, _, _ = self._pose_posterior(fix)
         self._load(x, P)
+
+    def _pose_posterior(self, fix: PoseFix) -> tuple[
+            tuple[float, ...], tuple[float, ...], tuple[float, float, float],
+            tuple[float, ...], float]:
+        """:func:`update_pose_joseph` of ``fix`` on ``kf.x``, ``kf.P`` (left unchanged)."""
+        return update_pose_joseph(self._kf.x.tolist(), self._kf.P.ravel().tolist(),
+                                  (fix.x, fix.y, fix.theta), self._R_pose_diag)
 
     def _reset_pose(self, fix: PoseFix) -> None:
         """Put the pose at ``fix`` (heading on the branch nearest the estimate), P pose = R."""

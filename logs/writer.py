@@ -165,13 +165,13 @@ class _RowLayout:
                                  f'for row field "{name}", but its type is {node.get("type")}; '
                                  f'pass it as a constant')
         paths = [path for path, _ in fields]
-        top = {path[0] for path in paths} | set(constants)
-        repeated = {".".join(p) for p in paths if paths.count(p) > 1}
-        repeated |= {path[0] for path in paths} & set(constants)
+        tops = {path[0] for path in paths}
+        repeated = {".".join(p) for p in paths if paths.count(p) > 1} | (tops & set(constants))
         if repeated:
             raise ValueError(f'Expected each field once, but got {", ".join(sorted(repeated))} '
                              f"more than once")
-        missing = [key for key in schema.get("required", []) if key not in top]
+        missing = [key for key in schema.get("required", [])
+                   if key not in tops and key not in constants]
         if missing:
             raise ValueError(f'Expected every field of "{schema.get("title")}", but '
                              f'{", ".join(missing)} {"is" if len(missing) == 1 else "are"} '
@@ -269,7 +269,6 @@ class LogWriter:
         self._last_send = 0.0  # perf_counter of the last hand-over to the sink
         # row channel id -> (struct of the pipe record with the values, payload size, layout)
         self._rows: dict[int, tuple[struct.Struct, int, bytes]] = {}
-        self._row_values: dict[int, int] = {}  # row channel id -> number of values
         self._channel_ids: dict[str, int] = {}
         self._channel_schemas: dict[int, str] = {}
         self._channel_topics: dict[int, str] = {}
@@ -387,7 +386,6 @@ class LogWriter:
             return channel_id
         record = struct.Struct(_PIPE_RECORD.format + layout.codes)
         self._rows[channel_id] = (record, layout.struct.size, data)
-        self._row_values[channel_id] = len(layout.codes)
         self._queue_record(_OP_ROW_LAYOUT, channel_id, 0, data)
         return channel_id
 
@@ -415,7 +413,7 @@ class LogWriter:
         try:
             self._pending.append(record.pack(_OP_ROW, channel_id, log_time_ns, size, *values))
         except struct.error as error:
-            count = self._row_values[channel_id]
+            count = len(record.format) - len(_PIPE_RECORD.format)  # one code a value
             reason = (f"expected {count} values, got {len(values)}" if len(values) != count
                       else str(error))
             raise TypeError(f'Cannot pack the row on "{self._channel_topics[channel_id]}" at '
