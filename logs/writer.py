@@ -10,10 +10,11 @@ processes:
   values, in the order given once to :meth:`LogWriter.row_channel`, are packed as binary
   (one ``struct`` call) and the *sink* builds the JSON message from them;
 * :meth:`LogWriter.service`, called in the loop's idle time after the torques are sent,
-  serialises pending messages to JSON (orjson, about 1.5 us each) and hands the bytes to the
-  *log sink* through a pipe, without blocking, in batches (:data:`SEND_BYTES` or
-  :data:`SEND_INTERVAL_S`): one write per cycle cost the loop ~10 us and woke the sink each
-  time;
+  serialises pending messages to JSON (orjson, about 1.5 us each) and copies the bytes into
+  a ring buffer in shared memory (a ``memcpy``, no system call); every :data:`SEND_BYTES` or
+  :data:`SEND_INTERVAL_S` an 8-byte write on a *doorbell* pipe tells the sink how far the
+  ring is filled. Handing the bytes down the pipe itself cost the loop 60-70 us a batch (the
+  kernel allocates the pipe's pages), ~10 us when written every cycle;
 * the log sink, a process forked when the file is opened and run at ``SCHED_IDLE`` (it never
   takes a core from the loop), builds the MCAP records, closes chunks, compresses them and
   writes the file, off the loop's process (a chunk close costs 0.25-4 ms: in the loop it was
@@ -21,19 +22,21 @@ processes:
 
 Chunks are closed every ``chunk_flush_s`` of *log* time or at :data:`CHUNK_BYTES`, whichever
 comes first, and the file is flushed to the OS after each chunk. The sink finishes the file
-(summary, index, footer) when the pipe closes, which also happens when the writing process
-is killed with SIGKILL: what was in the pipe is written and the file is indexed; only a
-killed sink leaves a torn file, whose complete chunks a linear reader recovers
-(:func:`recover` rewrites it as a finished, indexed file). Chunk boundaries depend only on
-the messages, never on the wall clock or on how ``service()`` was scheduled, so the same
-sequence of ``write()`` calls gives a byte-identical file.
+(summary, index, footer) when the doorbell pipe closes, which also happens when the writing
+process is killed with SIGKILL: the ring outlives the writer, so everything ``service()``
+handed over is written and the file is indexed; only a killed sink leaves a torn file, whose
+complete chunks a linear reader recovers (:func:`recover` rewrites it as a finished, indexed
+file). Chunk boundaries depend only on the messages, never on the wall clock or on how
+``service()`` was scheduled, so the same sequence of ``write()`` calls gives a byte-identical
+file.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import gc
+import math
+import mmap
 import os
 import signal
 import struct
@@ -63,13 +66,13 @@ CHUNK_BYTES = 1 << 20
 COMPRESSION = CompressionType.LZ4
 #: The MCAP header's library field.
 LIBRARY = f"wmr-hil {LIBRARY_IDENTIFIER}"
-#: Capacity asked for the pipe to the sink [bytes] (Linux's default limit for
-#: ``F_SETPIPE_SZ``): about 0.25 s of a controller's 1 kHz stream if the sink falls behind.
-PIPE_BYTES = 1 << 20
-#: Serialised records are handed to the sink once this many are waiting [bytes] ...
+#: Size of the ring buffer from the writer to its sink [bytes]: about 4 s of a controller's
+#: 1 kHz stream if the sink falls behind (past that, records wait in the writer's memory).
+RING_BYTES = 1 << 22
+#: The sink is told about new records in the ring once this many are waiting [bytes] ...
 SEND_BYTES = 1 << 18
-#: ... or once this long has passed since the last hand-over [s]: what a SIGKILL can lose
-#: on top of the messages not yet serialised.
+#: ... or once this long has passed since it was last told [s]. A SIGKILL of the writer
+#: loses only the messages that :meth:`LogWriter.service` has not serialised yet.
 SEND_INTERVAL_S = 0.2
 
 # Size of a Message record around its data: opcode, length, channel id, sequence,
@@ -84,14 +87,20 @@ _MCAP_CHUNK_SIZE = 1 << 62
 #: orjson options: keys sorted (canonical bytes), numpy scalars and arrays accepted.
 _JSON_OPTIONS = orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
-# Records on the pipe to the sink: opcode, channel or schema id, a value (a message's log
+# Records in the stream to the sink: opcode, channel or schema id, a value (a message's log
 # time [ns], a channel's schema id), payload length [bytes], then the payload.
-_PIPE_RECORD = struct.Struct("<BHqI")
+_SINK_RECORD = struct.Struct("<BHqI")
 _OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW = range(6)
 # struct codes of a row's JSON Schema types (little-endian, no padding)
 _ROW_CODES = {"integer": "q", "number": "d", "boolean": "?"}
 # The sink's answer to a flush request on the status pipe.
 _FLUSHED = b"F"
+# A ring position on the doorbell pipe and in the ring's header (bytes since the start).
+_POSITION = struct.Struct("<Q")
+# The ring's header holds the writer's committed head; the data start at _RING_DATA.
+_HEAD, _RING_DATA = 0, 64
+# How long a writer that waits for room in the ring sleeps between looks [s].
+_RING_POLL_S = 5e-4
 
 
 def encode_message(message: Mapping[str, Any]) -> bytes:
@@ -128,7 +137,7 @@ class _RowLayout:
                     constants: Mapping[str, Any]) -> _RowLayout:
         """Resolve dotted field ``names`` against a JSON Schema: integers are packed as int64,
         numbers as float64 (NaN is written as null), booleans as bool, fixed-length number arrays as
-        that many float64.
+        that many float64; ``name[n]`` is an array of ``n`` numbers where the schema allows it.
 
         Raises
         ------
@@ -139,6 +148,10 @@ class _RowLayout:
         fields: list[tuple[tuple[str, ...], int]] = []
         codes = ""
         for name in names:
+            length = None
+            if name.endswith("]") and "[" in name:
+                name, _, digits = name[:-1].rpartition("[")
+                length = int(digits) if digits.isdigit() else -1
             path = tuple(name.split("."))
             node: Any = schema
             for key in path:
@@ -152,18 +165,27 @@ class _RowLayout:
                                      f'got "{name}"')
             kinds = node.get("type")
             kinds = [k for k in ([kinds] if isinstance(kinds, str) else kinds or []) if k != "null"]
-            if kinds == ["array"] and node.get("minItems") is not None \
-                    and node.get("minItems") == node.get("maxItems"):
-                count = int(node["minItems"])
-                fields.append((path, count))
-                codes += "d" * count
-            elif len(kinds) == 1 and kinds[0] in _ROW_CODES:
+            low, high = node.get("minItems", 0), node.get("maxItems", math.inf)
+            if length is None and low == high:
+                length = low
+            if kinds == ["array"] and length is not None and low <= length <= high:
+                fields.append((path, length))
+                codes += "d" * length
+            elif length is None and len(kinds) == 1 and kinds[0] in _ROW_CODES:
                 fields.append((path, 0))
                 codes += _ROW_CODES[kinds[0]]
+            elif kinds == ["array"]:
+                raise ValueError(f'Expected a length the schema allows for row array "{name}", '
+                                 f"but got {'none' if length is None else length}"
+                                 + ("" if length is not None or low == high else
+                                    f': name it "{name}[n]"'))
+            elif length is not None:
+                raise ValueError(f'Expected an array for row field "{name}[{length}]", but its '
+                                 f'type is {node.get("type")}')
             else:
-                raise ValueError(f'Expected a number, integer, boolean or fixed-length array '
-                                 f'for row field "{name}", but its type is {node.get("type")}; '
-                                 f'pass it as a constant')
+                raise ValueError(f'Expected a number, integer, boolean or array for row field '
+                                 f'"{name}", but its type is {node.get("type")}; pass it as '
+                                 f"a constant")
         paths = [path for path, _ in fields]
         tops = {path[0] for path in paths}
         repeated = {".".join(p) for p in paths if paths.count(p) > 1} | (tops & set(constants))
@@ -207,6 +229,61 @@ class _RowLayout:
                 target = target.setdefault(key, {})
             target[path[-1]] = value
         return message
+
+
+
+class _Ring:
+    """A byte ring in shared memory from one writer to its sink (created before the fork).
+
+    Positions count bytes since the start. The writer copies bytes in at its :attr:`head`
+    and tells the sink the new head on the doorbell pipe; the sink copies them out up to
+    there and answers with its :attr:`tail` on the tail pipe, which the writer reads when it
+    needs room. The positions travel only through pipes, whose system calls order the bytes
+    before them on any CPU. The writer also stores its head in the ring after each batch
+    (:meth:`commit`); the sink reads that one only once the doorbell pipe has closed, when the
+    writer has finished or died: a killed writer's last batches are not lost.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._map = mmap.mmap(-1, _RING_DATA + size)
+        block = bytes(1 << 16)  # touch every page now, not on the loop's first pass
+        for start in range(0, len(self._map), len(block)):
+            end = min(start + len(block), len(self._map))
+            self._map[start:end] = block[:end - start]
+        self.head = 0  # the writer's: bytes put
+        self.tail = 0  # bytes taken (on the writer's side: as the sink last answered)
+
+    def room(self) -> int:
+        """Bytes the writer can put (as far as it knows the tail)."""
+        return self.size - (self.head - self.tail)
+
+    def put(self, data: bytearray) -> int:
+        """Copy as much of the start of ``data`` as fits; return how many bytes."""
+        count = min(len(data), self.room())
+        start = self.head % self.size
+        first = min(count, self.size - start)
+        with memoryview(data) as view:
+            self._map[_RING_DATA + start:_RING_DATA + start + first] = view[:first]
+            self._map[_RING_DATA:_RING_DATA + count - first] = view[first:count]
+        self.head += count
+        return count
+
+    def commit(self) -> None:
+        """Store the head in the ring, for the sink to read after the writer is gone."""
+        _POSITION.pack_into(self._map, _HEAD, self.head)
+
+    def committed(self) -> int:
+        """The head the writer last committed (read it only once the writer is gone)."""
+        return int(_POSITION.unpack_from(self._map, _HEAD)[0])
+
+    def take(self, head: int, out: bytearray) -> None:
+        """Append the bytes from the tail up to ``head`` to ``out`` (the sink's side)."""
+        while self.tail < head:
+            start = self.tail % self.size
+            end = min(start + head - self.tail, self.size)
+            out += self._map[_RING_DATA + start:_RING_DATA + end]
+            self.tail += end - start
 
 
 class LogWriter:
@@ -264,10 +341,11 @@ class LogWriter:
         stream.flush()
         # messages to serialise, and packed rows (bytes), in write order
         self._pending: deque[tuple[int, int, dict[str, Any]] | bytes] = deque()
-        self._out = bytearray()  # serialised records the pipe has not taken yet
+        self._out = bytearray()  # serialised records the ring has no room for yet
         self._unsent = 0  # messages in self._out
-        self._last_send = 0.0  # perf_counter of the last hand-over to the sink
-        # row channel id -> (struct of the pipe record with the values, payload size, layout)
+        self._last_send = 0.0  # perf_counter of the last doorbell
+        self._told = 0  # the ring head the sink was last told
+        # row channel id -> (struct of the record with the values, payload size, layout)
         self._rows: dict[int, tuple[struct.Struct, int, bytes]] = {}
         self._channel_ids: dict[str, int] = {}
         self._channel_schemas: dict[int, str] = {}
@@ -277,26 +355,27 @@ class LogWriter:
         self.sink_usage: dict[str, float] | None = None
         self._failure = ""
         self._failure_raised = False  # close() does not raise the same failure again
-        data_read, self._data = os.pipe()
+        self._ring = _Ring(RING_BYTES)
+        doorbell_read, self._doorbell = os.pipe()
+        self._tails, tails_write = os.pipe()
         self._status, status_write = os.pipe()
-        with contextlib.suppress(OSError):
-            fcntl.fcntl(self._data, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
         #: process id of the log sink
         self.sink_pid = os.fork()
         if self.sink_pid == 0:  # the sink: never returns
             code = 1
             try:
-                os.close(self._data)
-                os.close(self._status)
-                _detach_sink(keep=(data_read, status_write, stream.fileno()))
+                for fd in (self._doorbell, self._tails, self._status):
+                    os.close(fd)
+                _detach_sink(keep=(doorbell_read, tails_write, status_write, stream.fileno()))
                 code = _LogSink(mcap, stream, round(chunk_flush_s * 1e9)).run(
-                    data_read, status_write)
+                    self._ring, doorbell_read, tails_write, status_write)
             finally:
                 os._exit(code)
-        os.close(data_read)
-        os.close(status_write)
+        for fd in (doorbell_read, tails_write, status_write):
+            os.close(fd)
         stream.close()  # the sink owns the file now (the header is flushed)
-        os.set_blocking(self._data, False)
+        os.set_blocking(self._doorbell, False)
+        os.set_blocking(self._tails, False)
 
     @property
     def backlog(self) -> int:
@@ -362,7 +441,8 @@ class LogWriter:
         fields : sequence of str
             The message's fields in the order :meth:`write_row` takes their values; a dotted
             name for a field of a nested object (``"diagnostics.s1"``). Types come from the
-            schema; a fixed-length array of ``n`` numbers takes ``n`` values.
+            schema; a fixed-length array of ``n`` numbers takes ``n`` values, and so does
+            ``"name[n]"`` for an array the schema leaves open (``"innovation[3]"``).
         constants : mapping, optional
             Fields that are the same in every message (strings, for one).
 
@@ -384,7 +464,7 @@ class LogWriter:
                 raise ValueError(f'Expected the row layout already registered for topic '
                                  f'"{topic}", but got another one')
             return channel_id
-        record = struct.Struct(_PIPE_RECORD.format + layout.codes)
+        record = struct.Struct(_SINK_RECORD.format + layout.codes)
         self._rows[channel_id] = (record, layout.struct.size, data)
         self._queue_record(_OP_ROW_LAYOUT, channel_id, 0, data)
         return channel_id
@@ -413,7 +493,7 @@ class LogWriter:
         try:
             self._pending.append(record.pack(_OP_ROW, channel_id, log_time_ns, size, *values))
         except struct.error as error:
-            count = len(record.format) - len(_PIPE_RECORD.format)  # one code a value
+            count = len(record.format) - len(_SINK_RECORD.format)  # one code a value
             reason = (f"expected {count} values, got {len(values)}" if len(values) != count
                       else str(error))
             raise TypeError(f'Cannot pack the row on "{self._channel_topics[channel_id]}" at '
@@ -445,8 +525,8 @@ class LogWriter:
     def service(self, budget_s: float) -> None:
         """Serialise pending messages for about ``budget_s`` seconds and pass them to the sink.
 
-        Always makes progress (at least one message); never blocks on the pipe (what it does
-        not take now goes with the next call).
+        Always makes progress (at least one message); never blocks (what the ring has no
+        room for now goes with the next call).
 
         Raises
         ------
@@ -464,10 +544,7 @@ class LogWriter:
                 if time.perf_counter() >= deadline:
                     break
         finally:
-            now = time.perf_counter()
-            if len(self._out) >= SEND_BYTES or now - self._last_send >= SEND_INTERVAL_S:
-                self._last_send = now
-                self._send(block=False)
+            self._send(block=False)
 
     def flush(self) -> None:
         """Serialise everything pending; wait until the sink has closed the open chunk and
@@ -483,6 +560,7 @@ class LogWriter:
             self._serialise(self._pending.popleft())
         self._queue_record(_OP_FLUSH, 0, 0, b"")
         self._send(block=True)
+        self._ring_doorbell(block=True)
         if os.read(self._status, 1) != _FLUSHED:
             self._failure_raised = True
             raise LogFileError(self._sink_failure() or f'The log sink of "{self.path}" '
@@ -512,9 +590,11 @@ class LogWriter:
                     first_error = first_error or error
             with contextlib.suppress(LogFileError):  # a dead sink is reported below
                 self._send(block=True)
+                self._ring_doorbell(block=True)
         finally:
-            os.close(self._data)
+            os.close(self._doorbell)
             failure = self._sink_failure()
+            os.close(self._tails)
         if failure and not self._failure_raised:
             raise LogFileError(failure)
         if first_error is not None:
@@ -536,11 +616,11 @@ class LogWriter:
             raise ValueError(f'Log "{self.path}" is closed')
 
     def _queue_record(self, op: int, ident: int, log_time_ns: int, payload: bytes) -> None:
-        self._out += _PIPE_RECORD.pack(op, ident, log_time_ns, len(payload))
+        self._out += _SINK_RECORD.pack(op, ident, log_time_ns, len(payload))
         self._out += payload
 
     def _serialise(self, item: tuple[int, int, dict[str, Any]] | bytes) -> None:
-        if isinstance(item, bytes):  # a packed row: its pipe record is ready
+        if isinstance(item, bytes):  # a packed row: its record is ready
             self._out += item
             self._unsent += 1
             return
@@ -554,28 +634,51 @@ class LogWriter:
         self._unsent += 1
 
     def _send(self, *, block: bool) -> None:
-        """Write what the pipe takes (all of it when ``block``)."""
-        out = self._out
+        """Move the serialised records into the ring (all of them when ``block``, waiting for
+        room); ring the doorbell when :data:`SEND_BYTES` or :data:`SEND_INTERVAL_S` is due."""
+        ring, out = self._ring, self._out
+        while True:
+            if out:
+                if len(out) > ring.room():
+                    self._read_tails()
+                del out[:ring.put(out)]
+                ring.commit()
+            if not out:
+                self._unsent = 0
+            now = time.perf_counter()
+            if ring.head - self._told >= SEND_BYTES or (
+                    ring.head > self._told and now - self._last_send >= SEND_INTERVAL_S):
+                self._ring_doorbell()
+            if not out or not block:
+                return
+            self._ring_doorbell()  # a full ring: make sure the sink knows, and is alive
+            time.sleep(_RING_POLL_S)
+
+    def _read_tails(self) -> None:
+        """Take the newest of the tails the sink has answered with."""
+        with contextlib.suppress(BlockingIOError):
+            while tails := os.read(self._tails, 1 << 12):  # whole 8-byte tails
+                self._ring.tail = _POSITION.unpack_from(tails, len(tails) - _POSITION.size)[0]
+
+    def _ring_doorbell(self, *, block: bool = False) -> None:
+        """Tell the sink the ring's head; unless ``block``, give up if the pipe is full (the
+        next call tells it again)."""
+        self._last_send = time.perf_counter()
+        head = self._ring.head
         if block:
-            os.set_blocking(self._data, True)
+            os.set_blocking(self._doorbell, True)
         try:
-            while out:
-                try:
-                    written = os.write(self._data, out)
-                except BlockingIOError:
-                    return
-                del out[:written]
-                if not block:
-                    break
+            os.write(self._doorbell, _POSITION.pack(head))
+            self._told = head
+        except BlockingIOError:
+            pass
         except BrokenPipeError:
             self._failure_raised = True
             raise LogFileError(self._sink_failure() or f'The log sink of "{self.path}" '
                                "has stopped") from None
         finally:
             if block:
-                os.set_blocking(self._data, False)
-            if not out:
-                self._unsent = 0
+                os.set_blocking(self._doorbell, False)
 
     def _sink_failure(self) -> str:
         """Reap the sink if it has ended; return its error ('' if none or still running)."""
@@ -604,7 +707,7 @@ class LogWriter:
 
 
 class _LogSink:
-    """The sink process's loop: pipe records in, MCAP records out."""
+    """The sink process's loop: records from the ring in, MCAP records out."""
 
     def __init__(self, mcap: Writer, stream: BinaryIO, chunk_flush_ns: int) -> None:
         self._mcap = mcap
@@ -615,23 +718,21 @@ class _LogSink:
         self._chunk_start_ns: int | None = None
         self._chunk_bytes = 0
 
-    def run(self, data: int, status: int) -> int:
-        """Apply records until the pipe closes, then finish the file; return the exit status."""
+    def run(self, ring: _Ring, doorbell: int, tails: int, status: int) -> int:
+        """Apply the ring's records up to each head the doorbell brings, answering with the
+        tail, until the pipe closes; then up to the writer's committed head, and finish the
+        file. Return the exit status."""
+        os.set_blocking(tails, False)
         try:
             buffer = bytearray()
-            header = _PIPE_RECORD.size
-            while chunk := os.read(data, PIPE_BYTES):
-                buffer += chunk
-                start = 0
-                while len(buffer) - start >= header:
-                    op, ident, value, size = _PIPE_RECORD.unpack_from(buffer, start)
-                    end = start + header + size
-                    if end > len(buffer):
-                        break
-                    self._apply(op, ident, value, bytes(buffer[start + header:end]),
-                                status)
-                    start = end
-                del buffer[:start]
+            while heads := os.read(doorbell, 1 << 12):  # whole 8-byte heads (atomic writes)
+                ring.take(_POSITION.unpack_from(heads, len(heads) - _POSITION.size)[0], buffer)
+                # a full pipe: the writer has not needed room for a while; it asks again
+                with contextlib.suppress(BlockingIOError, BrokenPipeError):
+                    os.write(tails, _POSITION.pack(ring.tail))
+                self._apply_all(buffer, status)
+            ring.take(ring.committed(), buffer)
+            self._apply_all(buffer, status)
             # a partial record left by a killed writer is dropped
             self._mcap.finish()
             self._stream.close()
@@ -639,6 +740,19 @@ class _LogSink:
             os.write(status, f"Log sink: {type(error).__name__}: {error}".encode())
             return 1
         return 0
+
+    def _apply_all(self, buffer: bytearray, status: int) -> None:
+        """Apply the complete records at the start of ``buffer`` and remove them."""
+        header = _SINK_RECORD.size
+        start = 0
+        while len(buffer) - start >= header:
+            op, ident, value, size = _SINK_RECORD.unpack_from(buffer, start)
+            end = start + header + size
+            if end > len(buffer):
+                break
+            self._apply(op, ident, value, bytes(buffer[start + header:end]), status)
+            start = end
+        del buffer[:start]
 
     def _apply(self, op: int, ident: int, value: int, payload: bytes, status: int) -> None:
         if op == _OP_ROW:
@@ -662,7 +776,7 @@ class _LogSink:
             self._close_chunk()
             os.write(status, _FLUSHED)
         else:
-            raise RuntimeError(f"unknown pipe record {op}")
+            raise RuntimeError(f"unknown record {op} from the writer")
 
     def _add_message(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
         if self._chunk_start_ns is None:
@@ -699,7 +813,7 @@ def _detach_sink(keep: tuple[int, ...]) -> None:
     SIGTERM (Ctrl-C reaches the whole process group; the writer's own stop closes the pipe),
     and trades the loop's scheduling and CPU pinning for ``SCHED_IDLE`` on every CPU: the
     sink runs only on a core nothing else wants, so it never delays the loop or the plant
-    (it needs a few percent of one core; a backlog waits in the pipe).
+    (it needs a few percent of one core; a backlog waits in the ring).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)

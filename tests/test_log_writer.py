@@ -37,7 +37,7 @@ from logs.schemas import (
     planar_pose_values,
     pose_in_frame,
 )
-from logs.writer import CHUNK_BYTES, SEND_INTERVAL_S, LogWriter, encode_message, recover
+from logs.writer import CHUNK_BYTES, RING_BYTES, LogWriter, encode_message, recover
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "logs" / "schemas"
 
@@ -253,9 +253,11 @@ def test_same_writes_give_byte_identical_files_whatever_the_service_budget(
     assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
 
 
-def row_form(message: dict[str, Any]) -> tuple[tuple[str, ...], tuple[Any, ...],
-                                              dict[str, Any]]:
-    """A message as row fields (dotted for nested objects), values and constants."""
+def row_form(topic: str, message: dict[str, Any]) -> tuple[tuple[str, ...], tuple[Any, ...],
+                                                          dict[str, Any]]:
+    """A message of ``topic`` as row fields (dotted for nested objects, ``name[n]`` for arrays
+    of open length), values and constants."""
+    properties = SCHEMAS[TOPICS[topic].schema_name].definition["properties"]
     fields: list[str] = []
     values: list[Any] = []
     constants: dict[str, Any] = {}
@@ -265,16 +267,20 @@ def row_form(message: dict[str, Any]) -> tuple[tuple[str, ...], tuple[Any, ...],
         elif isinstance(value, dict):
             fields += [f"{key}.{inner}" for inner in value]
             values += value.values()
+        elif isinstance(value, list):
+            fields.append(key if "minItems" in properties[key] else f"{key}[{len(value)}]")
+            values += value
         else:
             fields.append(key)
-            values += value if isinstance(value, list) else [value]
+            values.append(value)
     return tuple(fields), tuple(values), constants
 
 
-# topics whose every field is a number, an integer, a boolean, a fixed-length array, an
+# topics whose every field is a number, an integer, a boolean, an array of numbers, an
 # object of numbers, or a constant string
 ROW_TOPICS = ["/plant/truth", "/control/cycle", "/control/reference", "/control/command",
-              "/control/internal", "/estimator/state", "/drives/state", "/bus/heartbeat"]
+              "/control/internal", "/estimator/state", "/estimator/innovation", "/drives/state",
+              "/bus/heartbeat"]
 
 
 def test_rows_give_the_same_bytes_as_the_messages_they_stand_for(tmp_path: Path) -> None:
@@ -282,7 +288,7 @@ def test_rows_give_the_same_bytes_as_the_messages_they_stand_for(tmp_path: Path)
         for seq in range(300):
             for topic in ROW_TOPICS:
                 message = sample_messages(seq)[topic]
-                fields, values, constants = row_form(message)
+                fields, values, constants = row_form(topic, message)
                 dicts.write(dicts.channel(topic), seq * 1_000_000, message)
                 channel = rows.row_channel(topic, fields, constants=constants)
                 rows.write_row(channel, seq * 1_000_000, values)
@@ -307,7 +313,7 @@ def test_planar_pose_rows_are_the_foxglove_messages_of_the_helpers(tmp_path: Pat
 
 
 def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
-    fields, values, constants = row_form(sample_messages(0)["/control/command"])
+    fields, values, constants = row_form("/control/command", sample_messages(0)["/control/command"])
     with LogWriter(tmp_path / "run.mcap") as writer:
         with pytest.raises(ValueError, match="tau2_sent is missing"):
             writer.row_channel("/control/command", fields[:5] + fields[6:],
@@ -318,8 +324,13 @@ def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
             writer.row_channel("/control/command", (*fields, "seq"), constants=constants)
         with pytest.raises(ValueError, match='got "bogus"'):
             writer.row_channel("/control/command", (*fields, "bogus"), constants=constants)
-        with pytest.raises(ValueError, match="variable|fixed-length"):
-            writer.row_channel("/estimator/innovation", ("seq", "t", "sensor", "innovation"))
+        with pytest.raises(ValueError, match='got none: name it "innovation\\[n\\]"'):
+            writer.row_channel("/estimator/innovation", ("seq", "t", "innovation", "S[1]", "nis",
+                                                         "accepted"), constants={"sensor": "a"})
+        with pytest.raises(ValueError, match='row array "P", but got 2$'):
+            writer.row_channel("/estimator/state", ("seq", "t", "x", "y", "theta", "P[2]"))
+        with pytest.raises(ValueError, match='array for row field "seq\\[2\\]", but its type is int'):
+            writer.row_channel("/control/command", ("seq[2]", *fields[1:]), constants=constants)
         channel = writer.row_channel("/control/command", fields, constants=constants)
         assert writer.row_channel("/control/command", fields, constants=constants) == channel
         with pytest.raises(ValueError, match="another one"):
@@ -545,9 +556,26 @@ def test_a_killed_writer_s_sink_finishes_the_file_with_all_it_was_given(
         seqs = [json.loads(message.data)["seq"] for _, _, message in reader.iter_messages()]
     assert seqs == list(range(len(seqs)))
     assert summary.statistics.message_count == len(seqs)
-    # lost: what the writer had not handed to the sink yet, at most SEND_INTERVAL_S of it
-    # (the child prints every 10th seq)
-    assert last_seq - seqs[-1] <= SEND_INTERVAL_S * 1000 + 10
+    # nothing service() handed over is lost (the child prints a seq after its service())
+    assert seqs[-1] >= last_seq
+
+
+def test_a_stalled_sink_never_blocks_service_and_loses_nothing(tmp_path: Path) -> None:
+    path = tmp_path / "stalled.mcap"
+    writer = LogWriter(path)
+    os.kill(writer.sink_pid, signal.SIGSTOP)
+    try:
+        count = 0
+        while writer.backlog < 10_000:  # the ring is full: the rest waits in the writer
+            writer.event(count, "INFO", "test", f"{count:08d}" + "x" * 200)
+            writer.service(1.0)
+            count += 1
+        assert count * 200 > RING_BYTES
+    finally:
+        os.kill(writer.sink_pid, signal.SIGCONT)
+    writer.close()
+    texts = [m["message"][:8] for _, _, m in read_messages(path)]
+    assert texts == [f"{k:08d}" for k in range(count)]
 
 
 def test_a_dead_sink_is_a_one_line_log_file_error_not_a_hang(tmp_path: Path) -> None:
