@@ -198,6 +198,8 @@ class ControllerNode:
         self.estop_seen = False
         self._last_enc_seq = 0
         self._last_cmd = (0.0, 0.0)
+        #: the law's diagnostic names, in the order of /control/internal's rows
+        self._diagnostic_names: tuple[str, ...] = ()
         ch = log.channel
         row = log.row_channel
         # the per-cycle topics are rows: their values in this order (see _log_cycle)
@@ -214,7 +216,11 @@ class ControllerNode:
             "state": row("/estimator/state", (
                 "seq", "t", "x", "y", "theta", "P", "v", "omega", "gyro_bias", "valid",
                 "predict_only")),
-            "internal": ch("/control/internal"), "innovation": ch("/estimator/innovation"),
+            "internal": ch("/control/internal"),
+            # the cycle's gyro update as a row; pose fixes (20 Hz, 3-d) as messages
+            "innovation": row("/estimator/innovation", (
+                "seq", "t", "innovation[1]", "S[1]", "nis", "accepted"),
+                constants={"sensor": "gyro"}),
             "heartbeat": ch("/bus/heartbeat"), "reject": ch("/bus/rejections"),
             "pose_est": row("/pose/estimate", POSE_ROW, schema_name="foxglove.PoseInFrame",
                             constants={"frame_id": "world"}),
@@ -580,12 +586,24 @@ class ControllerNode:
             est.predict_only))
         row(ch["command"], ns, (
             k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated))
-        if cmd.diagnostics:
-            write(ch["internal"], ns, {"seq": k, "t": t, "diagnostics": cmd.diagnostics})
+        diagnostics = cmd.diagnostics
+        if diagnostics:
+            if not self._diagnostic_names:  # the first: the law's names make the row
+                self._diagnostic_names = tuple(diagnostics)
+                ch["internal"] = self.log.row_channel("/control/internal", ("seq", "t", *(
+                    f"diagnostics.{name}" for name in self._diagnostic_names)))
+            if tuple(diagnostics) == self._diagnostic_names:
+                row(ch["internal"], ns, (k, t, *diagnostics.values()))
+            else:  # a law whose names change from cycle to cycle: as messages
+                write(ch["internal"], ns, {"seq": k, "t": t, "diagnostics": diagnostics})
         for inn in est.innovations:
-            write(ch["innovation"], ns, {
-                "seq": k, "t": t, "sensor": inn.sensor, "innovation": list(inn.innovation),
-                "S": list(inn.S), "nis": inn.nis, "accepted": inn.accepted})
+            if inn.sensor == "gyro":
+                row(ch["innovation"], ns, (k, t, *inn.innovation, *inn.S, inn.nis,
+                                           inn.accepted))
+            else:
+                write(ch["innovation"], ns, {
+                    "seq": k, "t": t, "sensor": inn.sensor, "innovation": list(inn.innovation),
+                    "S": list(inn.S), "nis": inn.nis, "accepted": inn.accepted})
         if k % FOXGLOVE_EVERY == 0:
             if est.valid:
                 pose = planar_pose_values(ns, est.x, est.y, est.theta)
