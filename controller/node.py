@@ -230,6 +230,9 @@ class ControllerNode:
                       constants={"parent_frame_id": "world", "child_frame_id": "base_link"}),
             "scene": ch("/scene/reference_path", "foxglove.SceneUpdate"),
         }
+        #: the rows of every cycle, written in one call
+        self._cycle_rows = log.row_group(
+            [self._ch[name] for name in ("cycle", "reference", "state", "command")])
 
     # -- time --------------------------------------------------------------------------
 
@@ -575,16 +578,17 @@ class ControllerNode:
         ch = self._ch
         if self.lockstep:  # no wall clock in a lock-step log: it must be reproducible
             period = lateness = compute = sensor_wait = latency = 0.0
-        row(ch["cycle"], ns, (
+        self.log.write_rows(self._cycle_rows, ns, (
+            # /control/cycle
             k, t, period * 1e6, lateness * 1e6, compute * 1e6, sensor_wait * 1e6,
-            latency * 1e6, missed > 0, missed, cmd.tau1, cmd.tau2))
-        row(ch["reference"], ns, (
+            latency * 1e6, missed > 0, missed, cmd.tau1, cmd.tau2,
+            # /control/reference
             k, t, ref.x1r, ref.y1r, ref.x2r, ref.y2r, ref.x3r, ref.y3r, ref.theta, ref.phi1_r,
-            ref.phi2_r, cmd.phi1_c, cmd.theta_c, ref.x_m, ref.y_m))
-        row(ch["state"], ns, (
+            ref.phi2_r, cmd.phi1_c, cmd.theta_c, ref.x_m, ref.y_m,
+            # /estimator/state
             k, t, est.x, est.y, est.theta, *est.P, est.v, est.omega, est.gyro_bias, est.valid,
-            est.predict_only))
-        row(ch["command"], ns, (
+            est.predict_only,
+            # /control/command
             k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated))
         diagnostics = cmd.diagnostics
         if diagnostics:

@@ -9,6 +9,8 @@ processes:
 * :meth:`LogWriter.write_row` is the cheaper form for a channel written every cycle: the
   values, in the order given once to :meth:`LogWriter.row_channel`, are packed as binary
   (one ``struct`` call) and the *sink* builds the JSON message from them;
+  :meth:`LogWriter.write_rows` packs the rows of several channels at one log time in one
+  call (a controller cycle's four: ~3x cheaper than four calls right after a sleep);
 * :meth:`LogWriter.service`, called in the loop's idle time after the torques are sent,
   serialises pending messages to JSON (orjson, about 1.5 us each) and copies the bytes into
   a ring buffer in shared memory (a ``memcpy``, no system call); every :data:`SEND_BYTES` or
@@ -90,7 +92,8 @@ _JSON_OPTIONS = orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY
 # Records in the stream to the sink: opcode, channel or schema id, a value (a message's log
 # time [ns], a channel's schema id), payload length [bytes], then the payload.
 _SINK_RECORD = struct.Struct("<BHqI")
-_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW = range(6)
+(_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW, _OP_ROW_GROUP,
+ _OP_ROWS) = range(8)
 # struct codes of a row's JSON Schema types (little-endian, no padding)
 _ROW_CODES = {"integer": "q", "number": "d", "boolean": "?"}
 # The sink's answer to a flush request on the status pipe.
@@ -347,6 +350,8 @@ class LogWriter:
         self._told = 0  # the ring head the sink was last told
         # row channel id -> (struct of the record with the values, payload size, layout)
         self._rows: dict[int, tuple[struct.Struct, int, bytes]] = {}
+        # row group id -> (struct of the record with all values, payload size, channel ids)
+        self._groups: dict[int, tuple[struct.Struct, int, tuple[int, ...]]] = {}
         self._channel_ids: dict[str, int] = {}
         self._channel_schemas: dict[int, str] = {}
         self._channel_topics: dict[int, str] = {}
@@ -493,11 +498,63 @@ class LogWriter:
         try:
             self._pending.append(record.pack(_OP_ROW, channel_id, log_time_ns, size, *values))
         except struct.error as error:
-            count = len(record.format) - len(_SINK_RECORD.format)  # one code a value
-            reason = (f"expected {count} values, got {len(values)}" if len(values) != count
-                      else str(error))
             raise TypeError(f'Cannot pack the row on "{self._channel_topics[channel_id]}" at '
-                            f"log time {log_time_ns} ns: {reason}") from None
+                            f"log time {log_time_ns} ns: "
+                            f"{self._pack_error(record, values, error)}") from None
+
+    def row_group(self, channel_ids: Sequence[int]) -> int:
+        """Register row channels written together at one log time (for :meth:`write_rows`);
+        return the group's id.
+
+        Raises
+        ------
+        ValueError
+            If the log is closed, or an id was not returned by :meth:`row_channel`.
+        """
+        self._check_open()
+        unknown = [ident for ident in channel_ids if ident not in self._rows]
+        if unknown or not channel_ids:
+            raise ValueError(f"Expected channel ids from LogWriter.row_channel(), but got "
+                             f"{list(channel_ids)!r}")
+        members = tuple(channel_ids)
+        for group_id, (_, _, known) in self._groups.items():
+            if known == members:
+                return group_id
+        codes = "".join(self._rows[ident][0].format[len(_SINK_RECORD.format):]
+                        for ident in members)
+        group_id = len(self._groups) + 1
+        record = struct.Struct(_SINK_RECORD.format + codes)
+        self._groups[group_id] = (record, record.size - _SINK_RECORD.size, members)
+        self._queue_record(_OP_ROW_GROUP, group_id, 0,
+                           struct.pack(f"<{len(members)}H", *members))
+        return group_id
+
+    def write_rows(self, group_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+        """Queue one message on each channel of a row group, in its order, at ``log_time_ns``
+        [ns]: ``values`` holds the rows' values one after the other (see :meth:`write_row`).
+
+        One ``struct`` call for all of them: the same file as a :meth:`write_row` each, at a
+        fraction of the cost.
+
+        Raises
+        ------
+        ValueError
+            If the log is closed or ``group_id`` was not returned by :meth:`row_group`.
+        TypeError
+            As :meth:`write_row`; nothing is queued.
+        """
+        group = self._groups.get(group_id)
+        if group is None or self._closed:
+            self._check_open()
+            raise ValueError(f"Expected a group id from LogWriter.row_group(), but got "
+                             f"{group_id!r}")
+        record, size, members = group
+        try:
+            self._pending.append(record.pack(_OP_ROWS, group_id, log_time_ns, size, *values))
+        except struct.error as error:
+            topics = ", ".join(self._channel_topics[ident] for ident in members)
+            raise TypeError(f"Cannot pack the rows on {topics} at log time {log_time_ns} ns: "
+                            f"{self._pack_error(record, values, error)}") from None
 
     def write(self, channel_id: int, log_time_ns: int, message: dict[str, Any]) -> None:
         """Queue ``message`` on ``channel_id`` at ``log_time_ns`` [ns] (also its publish time).
@@ -611,6 +668,12 @@ class LogWriter:
     ) -> None:
         self.close()
 
+    @staticmethod
+    def _pack_error(record: struct.Struct, values: tuple[Any, ...], error: struct.error) -> str:
+        count = len(record.format) - len(_SINK_RECORD.format)  # one code a value
+        return (f"expected {count} values, got {len(values)}" if len(values) != count
+                else str(error))
+
     def _check_open(self) -> None:
         if self._closed:
             raise ValueError(f'Log "{self.path}" is closed')
@@ -715,6 +778,7 @@ class _LogSink:
         self._chunk_flush_ns = chunk_flush_ns
         self._sequences: dict[int, int] = {}
         self._layouts: dict[int, _RowLayout] = {}
+        self._groups: dict[int, tuple[int, ...]] = {}
         self._chunk_start_ns: int | None = None
         self._chunk_bytes = 0
 
@@ -755,12 +819,22 @@ class _LogSink:
         del buffer[:start]
 
     def _apply(self, op: int, ident: int, value: int, payload: bytes, status: int) -> None:
-        if op == _OP_ROW:
+        if op == _OP_ROWS:
+            start = 0
+            for channel_id in self._groups[ident]:
+                layout = self._layouts[channel_id]
+                end = start + layout.struct.size
+                self._add_message(channel_id, value,
+                                  encode_message(layout.message(payload[start:end])))
+                start = end
+        elif op == _OP_ROW:
             self._add_message(ident, value, encode_message(self._layouts[ident].message(payload)))
         elif op == _OP_MESSAGE:
             self._add_message(ident, value, payload)
         elif op == _OP_ROW_LAYOUT:
             self._layouts[ident] = _RowLayout.from_bytes(payload)
+        elif op == _OP_ROW_GROUP:
+            self._groups[ident] = struct.unpack(f"<{len(payload) // 2}H", payload)
         elif op == _OP_SCHEMA:
             name, _, data = payload.partition(b"\0")
             if self._mcap.register_schema(name.decode(), SCHEMA_ENCODING, data) != ident:

@@ -298,6 +298,32 @@ def test_rows_give_the_same_bytes_as_the_messages_they_stand_for(tmp_path: Path)
     validate_log(tmp_path / "rows.mcap")
 
 
+def test_row_groups_give_the_same_bytes_as_their_rows_one_by_one(tmp_path: Path) -> None:
+    topics = ROW_TOPICS[1:5]
+    with LogWriter(tmp_path / "rows.mcap") as rows, LogWriter(tmp_path / "group.mcap") as group:
+        channels = {}
+        for topic in topics:
+            fields, _, constants = row_form(topic, sample_messages(0)[topic])
+            channels[topic] = rows.row_channel(topic, fields, constants=constants)
+            group.row_channel(topic, fields, constants=constants)
+        group_id = group.row_group([channels[topic] for topic in topics])
+        assert group.row_group([channels[topic] for topic in topics]) == group_id
+        for seq in range(300):
+            values: list[Any] = []
+            for topic in topics:
+                row = row_form(topic, sample_messages(seq)[topic])[1]
+                rows.write_row(channels[topic], seq * 1_000_000, row)
+                values += row
+            group.write_rows(group_id, seq * 1_000_000, tuple(values))
+        with pytest.raises(TypeError, match="/control/cycle, .*expected 41 values, got 40"):
+            group.write_rows(group_id, 0, tuple(values[:-1]))
+        with pytest.raises(ValueError, match="row_group"):
+            group.write_rows(group_id + 1, 0, tuple(values))
+        with pytest.raises(ValueError, match="row_channel"):
+            group.row_group([channels[topics[0]], 999])
+    assert (tmp_path / "group.mcap").read_bytes() == (tmp_path / "rows.mcap").read_bytes()
+
+
 def test_planar_pose_rows_are_the_foxglove_messages_of_the_helpers(tmp_path: Path) -> None:
     t_ns, x, y, theta = 2_500_000_001, 1.0, -2.0, 2.5
     with LogWriter(tmp_path / "rows.mcap") as rows, LogWriter(tmp_path / "dicts.mcap") as dicts:
