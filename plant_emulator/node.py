@@ -5,7 +5,11 @@ received before it (those of cycle k-1), then samples the sensors and answers.
 Real time: the truth runs on this process's own wall clock in fixed substeps of
 ``period / substeps``, integrated up to "now" whenever a frame arrives (and at least every
 10 ms for the drives' watchdogs); SYNC samples the state of the last whole substep, and
-commands are held from the substep in which they arrive. Plant time starts at the first SYNC.
+commands are held from the substep in which they arrive. From :data:`PREPARE_S` before the
+expected SYNC the plant is integrated through the end of the period, so that the SYNC's
+answer waits for no integration (a command that arrives in that window is held from the
+next period), and it polls for the SYNC instead of sleeping (a sleeping process wakes tens
+of microseconds late). Plant time starts at the first SYNC.
 """
 
 from __future__ import annotations
@@ -27,8 +31,11 @@ from plant_emulator.plant import Plant
 ACCEPTED_FRAMES = ("NMT", "ESTOP", "SYNC", "TORQUE_L", "TORQUE_R", "HEARTBEAT_CONTROLLER")
 #: heartbeat period of every emulated node [s]
 HEARTBEAT_S = 0.1
-#: real time: integrate up to "now" this long before each expected SYNC [s]
-PREPARE_S = 150e-6
+#: real time: integrate through the end of the period this long before each expected SYNC,
+#: then poll for it [s]
+PREPARE_S = 300e-6
+#: real time: poll for a SYNC at most this long past its expected time, then sleep [s]
+SYNC_POLL_S = 500e-6
 #: /pose/truth is written every this many cycles (Foxglove message; /plant/truth has all)
 POSE_EVERY = 10
 
@@ -51,7 +58,11 @@ class PlantNode:
         self.decoder = protocol.FrameDecoder(ACCEPTED_FRAMES)
         self.last_seq = -1  # unwrapped seq of the last SYNC
         self.started = False
-        self.t0_wall = 0.0
+        self.t0_wall = 0.0  # perf_counter time of the first SYNC: plant time 0
+        self.seq0 = 0  # its seq
+        #: perf_counter time at which SYNC seq0 would have arrived with the least delay seen
+        #: (the controller's schedule: the first SYNC may come late)
+        self.sync_origin = 0.0
         self.substeps_done = 0
         self.next_heartbeat = 0.0
         self.hb_counter = 0
@@ -70,11 +81,18 @@ class PlantNode:
             return max(self.last_seq if seq is None else seq, 0) * self.period_ns
         return time.time_ns()
 
+    def _next_sync(self) -> float:
+        """perf_counter time at which the next SYNC is expected (real time, started)."""
+        return self.sync_origin + (self.last_seq + 1 - self.seq0) * self.period_s
+
     def _catch_up(self, now: float) -> None:
-        """Integrate the whole substeps elapsed on the wall clock (real time only)."""
+        """Integrate the whole substeps elapsed on the wall clock, and from PREPARE_S before
+        the expected SYNC through the end of its period (real time only)."""
         if self.lockstep or not self.started:
             return
         due = int((now - self.t0_wall) / self.plant.substep_s)
+        if now >= self._next_sync() - PREPARE_S:
+            due = max(due, (self.last_seq + 1 - self.seq0) * self.plant_substeps())
         if due > self.substeps_done:
             self.plant.advance(due - self.substeps_done)
             self.substeps_done = due
@@ -90,7 +108,11 @@ class PlantNode:
         frame, values = decoded
         name = frame.name
         if name == "SYNC":
-            self.on_sync(int(values["seq"]))
+            arrival = None
+            if not self.lockstep:  # the kernel's receive time, if the interface gives one
+                age = time.time() - msg.timestamp
+                arrival = time.perf_counter() - (age if 0.0 <= age < self.period_s else 0.0)
+            self.on_sync(int(values["seq"]), arrival)
         elif name in ("TORQUE_L", "TORQUE_R"):
             wheel = 0 if name == "TORQUE_L" else 1
             self.plant.command_torque(wheel, float(values["torque"]),
@@ -106,19 +128,26 @@ class PlantNode:
             "t": self.plant.t, "reason": reason, "frame_id": frame_id, "text": text,
             "count": self.decoder.rejected[reason]})
 
-    def on_sync(self, seq16: int) -> None:
-        """Advance (lock-step), sample the sensors, answer, and log the truth."""
+    def on_sync(self, seq16: int, arrival: float | None = None) -> None:
+        """Advance (lock-step), sample the sensors, answer, and log the truth.
+
+        :param arrival: real time: perf_counter time at which the SYNC arrived
+        """
         seq = seq16 if self.last_seq < 0 else protocol.unwrap_seq(self.last_seq, seq16)
         if seq <= self.last_seq:
             return  # stale or duplicate SYNC: ignore (counted by the controller's side)
         if not self.started:
             self.started = True
             self.t0_wall = time.perf_counter()
+            self.seq0 = seq
+            self.sync_origin = self.t0_wall if arrival is None else arrival
             self.substeps_done = 0
             if self.lockstep and seq > 0:
                 self.plant.advance(self.plant_substeps() * seq)
         elif self.lockstep:
             self.plant.advance(self.plant_substeps() * (seq - self.last_seq))
+        elif arrival is not None:
+            self.sync_origin = min(self.sync_origin, arrival - (seq - self.seq0) * self.period_s)
         self.last_seq = seq
         sample = self.plant.sample(seq)
         seq16 = seq & 0xFFFF
@@ -188,9 +217,9 @@ class PlantNode:
     def serve(self, stop_after_s: float | None = None) -> None:
         """Serve until interrupted (KeyboardInterrupt/SystemExit) or ``stop_after_s`` of plant time.
 
-        Real time: shortly before each expected SYNC the truth is integrated up to "now", so
-        that a SYNC finds at most one substep left to do; logging is serviced only in the
-        time left before that point.
+        Real time: shortly before each expected SYNC the truth is integrated through the
+        end of the period and the bus polled (see the module's docstring); logging is
+        serviced only in the time left before that point.
         """
         while True:
             now = time.perf_counter()
@@ -200,12 +229,16 @@ class PlantNode:
                     self.send_heartbeats()
                     self.next_heartbeat = now + HEARTBEAT_S
             timeout = 0.05 if self.lockstep else 0.01
+            poll_until = 0.0
             if self.started and not self.lockstep:
-                prepare_at = (self.t0_wall + (self.last_seq + 1) * self.period_s
-                              - PREPARE_S)
+                prepare_at = self._next_sync() - PREPARE_S
                 if now < prepare_at:
                     timeout = min(timeout, prepare_at - now)
-            frames = self.bus.recv_all(timeout)
+                else:
+                    poll_until = prepare_at + PREPARE_S + SYNC_POLL_S
+            frames = self.bus.recv_all(0.0 if now < poll_until else timeout)
+            while not frames and time.perf_counter() < poll_until:
+                frames = self.bus.recv_all(0.0)
             now = time.perf_counter()
             self._catch_up(now)
             for msg in frames:
@@ -217,8 +250,7 @@ class PlantNode:
                 continue
             if self.started:
                 self._log_events(self.log_time_ns(), self.last_seq)
-                prepare_at = self.t0_wall + (self.last_seq + 1) * self.period_s - PREPARE_S
-                budget = prepare_at - time.perf_counter() - 50e-6
+                budget = self._next_sync() - PREPARE_S - time.perf_counter() - 50e-6
                 if budget > 0.0:
                     self.log.service(budget)
                     if not gc.isenabled() and self.last_seq % 100 == 0:
