@@ -1,15 +1,21 @@
-"""The Plant facade in lock-step, and the scenarios it emulates."""
+"""The Plant facade in lock-step, the scenarios it emulates, and the node's real-time clock."""
 
 from __future__ import annotations
 
 import math
+import time
+from pathlib import Path
 
+import can
 import pytest
 
+from drivers.bus import NodeBus
 from drivers.errors import ConfigError
 from drivers.protocol import ErrorBits, NmtCommand, NodeState
 from drivers.robot import RobotDescription, load_robot
+from logs.writer import LogWriter
 from plant_emulator.dynamics import COORDINATE_NAMES
+from plant_emulator.node import PREPARE_S, PlantNode
 from plant_emulator.plant import Plant, Sample
 from plant_emulator.scenarios import (
     DEFAULT_INITIAL_OFFSET,
@@ -243,3 +249,25 @@ def test_initial_offset_is_in_the_reference_start_frame() -> None:
     assert midpoint == pytest.approx((1.3, 2.0))  # right of a robot facing +y is +x
     assert x[2] == pytest.approx(math.pi / 2 + math.radians(15))
     assert x[5:] == [0.0, 0.0]
+
+
+def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
+        tmp_path: Path) -> None:
+    plant = make_plant()
+    substeps = plant.scenario.substeps
+    with can.Bus(interface="virtual", channel="plant-test") as bus, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        node = PlantNode(plant, NodeBus(bus, "plant"), log, period_s=PERIOD_S, lockstep=False)
+        base = time.perf_counter()
+        # the first SYNC came 0.4 ms late; the next two 0.1 and 0.3 ms after their slots
+        for seq, delay in ((0, 4e-4), (1, 1e-4), (2, 3e-4)):
+            node.on_sync(seq, base + seq * PERIOD_S + delay)
+        next_sync = base + 1e-4 + 3 * PERIOD_S
+        assert node._next_sync() == pytest.approx(next_sync, abs=1e-9)
+        # before the prepare point: only what the wall clock says is due
+        node._catch_up(next_sync - PREPARE_S - 1e-5)
+        assert node.substeps_done < 3 * substeps
+        # from it: through the end of the period, ahead of the wall clock
+        node._catch_up(next_sync - PREPARE_S)
+        assert node.substeps_done == 3 * substeps
+        assert plant.t == pytest.approx(3 * PERIOD_S)
