@@ -123,6 +123,7 @@ class PlantNode:
             self.plant.estop(int(values["source_node"]), int(values["reason"]))
 
     def _log_rejection(self) -> None:
+        assert self.decoder.last_rejection is not None
         reason, frame_id, text = self.decoder.last_rejection
         self.log.write(self._ch_reject, self.log_time_ns(), {
             "t": self.plant.t, "reason": reason, "frame_id": frame_id, "text": text,
