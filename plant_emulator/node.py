@@ -5,11 +5,12 @@ received before it (those of cycle k-1), then samples the sensors and answers.
 Real time: the truth runs on this process's own wall clock in fixed substeps of
 ``period / substeps``, integrated up to "now" whenever a frame arrives (and at least every
 10 ms for the drives' watchdogs); SYNC samples the state of the last whole substep, and
-commands are held from the substep in which they arrive. From :data:`PREPARE_S` before the
-expected SYNC the plant is integrated through the end of the period, so that the SYNC's
-answer waits for no integration (a command that arrives in that window is held from the
-next period), and it polls for the SYNC instead of sleeping (a sleeping process wakes tens
-of microseconds late). Plant time starts at the first SYNC.
+commands are held from the substep in which they arrive. From :data:`PREPARE_S` (less at
+high rates) before the expected SYNC the plant is integrated through the end of the period,
+so that the SYNC's answer waits for no integration (a command that arrives in that window is
+held from the next period), and it polls for the SYNC instead of sleeping (a sleeping process
+wakes tens of microseconds late). The SYNC is expected on the controller's schedule as the
+earliest arrivals show it. Plant time starts at the first SYNC.
 """
 
 from __future__ import annotations
@@ -32,10 +33,13 @@ ACCEPTED_FRAMES = ("NMT", "ESTOP", "SYNC", "TORQUE_L", "TORQUE_R", "HEARTBEAT_CO
 #: heartbeat period of every emulated node [s]
 HEARTBEAT_S = 0.1
 #: real time: integrate through the end of the period this long before each expected SYNC,
-#: then poll for it [s]
+#: then poll for it [s]; at most PREPARE_FRACTION of the period
 PREPARE_S = 300e-6
-#: real time: poll for a SYNC at most this long past its expected time, then sleep [s]
+PREPARE_FRACTION = 0.3
+#: real time: poll for a SYNC at most this long past its expected time, then sleep [s]; at
+#: most SYNC_POLL_FRACTION of the period (polling takes a core)
 SYNC_POLL_S = 500e-6
+SYNC_POLL_FRACTION = 0.25
 #: /pose/truth is written every this many cycles (Foxglove message; /plant/truth has all)
 POSE_EVERY = 10
 
@@ -55,6 +59,10 @@ class PlantNode:
         self.period_s = period_s
         self.period_ns = int(round(period_s * 1e9))
         self.lockstep = lockstep
+        #: real time: how long before an expected SYNC the plant prepares, and how long past
+        #: it it polls for the SYNC [s]
+        self.prepare_s = min(PREPARE_S, PREPARE_FRACTION * period_s)
+        self.sync_poll_s = min(SYNC_POLL_S, SYNC_POLL_FRACTION * period_s)
         self.decoder = protocol.FrameDecoder(ACCEPTED_FRAMES)
         self.last_seq = -1  # unwrapped seq of the last SYNC
         self.started = False
@@ -86,12 +94,12 @@ class PlantNode:
         return self.sync_origin + (self.last_seq + 1 - self.seq0) * self.period_s
 
     def _catch_up(self, now: float) -> None:
-        """Integrate the whole substeps elapsed on the wall clock, and from PREPARE_S before
+        """Integrate the whole substeps elapsed on the wall clock, and from prepare_s before
         the expected SYNC through the end of its period (real time only)."""
         if self.lockstep or not self.started:
             return
         due = int((now - self.t0_wall) / self.plant.substep_s)
-        if now >= self._next_sync() - PREPARE_S:
+        if now >= self._next_sync() - self.prepare_s:
             due = max(due, (self.last_seq + 1 - self.seq0) * self.plant_substeps())
         if due > self.substeps_done:
             self.plant.advance(due - self.substeps_done)
@@ -232,11 +240,11 @@ class PlantNode:
             timeout = 0.05 if self.lockstep else 0.01
             poll_until = 0.0
             if self.started and not self.lockstep:
-                prepare_at = self._next_sync() - PREPARE_S
+                prepare_at = self._next_sync() - self.prepare_s
                 if now < prepare_at:
                     timeout = min(timeout, prepare_at - now)
                 else:
-                    poll_until = prepare_at + PREPARE_S + SYNC_POLL_S
+                    poll_until = prepare_at + self.prepare_s + self.sync_poll_s
             frames = self.bus.recv_all(0.0 if now < poll_until else timeout)
             while not frames and time.perf_counter() < poll_until:
                 frames = self.bus.recv_all(0.0)
@@ -251,7 +259,7 @@ class PlantNode:
                 continue
             if self.started:
                 self._log_events(self.log_time_ns(), self.last_seq)
-                budget = self._next_sync() - PREPARE_S - time.perf_counter() - 50e-6
+                budget = self._next_sync() - self.prepare_s - time.perf_counter() - 50e-6
                 if budget > 0.0:
                     self.log.service(budget)
                     if not gc.isenabled() and self.last_seq % 100 == 0:

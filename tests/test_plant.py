@@ -15,7 +15,7 @@ from drivers.protocol import ErrorBits, NmtCommand, NodeState
 from drivers.robot import RobotDescription, load_robot
 from logs.writer import LogWriter
 from plant_emulator.dynamics import COORDINATE_NAMES
-from plant_emulator.node import PREPARE_S, PlantNode
+from plant_emulator.node import PlantNode
 from plant_emulator.plant import Plant, Sample
 from plant_emulator.scenarios import (
     DEFAULT_INITIAL_OFFSET,
@@ -265,9 +265,9 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
         next_sync = base + 1e-4 + 3 * PERIOD_S
         assert node._next_sync() == pytest.approx(next_sync, abs=1e-9)
         # before the prepare point: only what the wall clock says is due
-        node._catch_up(next_sync - PREPARE_S - 1e-5)
+        node._catch_up(next_sync - node.prepare_s - 1e-5)
         assert node.substeps_done < 3 * substeps
         # from it: through the end of the period, ahead of the wall clock
-        node._catch_up(next_sync - PREPARE_S)
+        node._catch_up(next_sync - node.prepare_s)
         assert node.substeps_done == 3 * substeps
         assert plant.t == pytest.approx(3 * PERIOD_S)
