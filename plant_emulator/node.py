@@ -9,8 +9,8 @@ commands are held from the substep in which they arrive. From :data:`PREPARE_S` 
 high rates) before the expected SYNC the plant is integrated through the end of the period,
 so that the SYNC's answer waits for no integration (a command that arrives in that window is
 held from the next period), and it polls for the SYNC instead of sleeping (a sleeping process
-wakes tens of microseconds late). The SYNC is expected on the controller's schedule as the
-earliest arrivals show it. Plant time starts at the first SYNC.
+wakes tens of microseconds late). Plant time starts at the first SYNC and runs on the
+controller's schedule as the earliest SYNC arrivals show it (the first may come late).
 """
 
 from __future__ import annotations
@@ -66,10 +66,10 @@ class PlantNode:
         self.decoder = protocol.FrameDecoder(ACCEPTED_FRAMES)
         self.last_seq = -1  # unwrapped seq of the last SYNC
         self.started = False
-        self.t0_wall = 0.0  # perf_counter time of the first SYNC: plant time 0
-        self.seq0 = 0  # its seq
-        #: perf_counter time at which SYNC seq0 would have arrived with the least delay seen
-        #: (the controller's schedule: the first SYNC may come late)
+        self.seq0 = 0  # seq of the first SYNC
+        #: real time: perf_counter time at which SYNC seq0 would have arrived with the least
+        #: delay seen (the controller's schedule: the first SYNC may come late); plant time
+        #: runs from it
         self.sync_origin = 0.0
         self.substeps_done = 0
         self.next_heartbeat = 0.0
@@ -98,7 +98,7 @@ class PlantNode:
         the expected SYNC through the end of its period (real time only)."""
         if self.lockstep or not self.started:
             return
-        due = int((now - self.t0_wall) / self.plant.substep_s)
+        due = int((now - self.sync_origin) / self.plant.substep_s)
         if now >= self._next_sync() - self.prepare_s:
             due = max(due, (self.last_seq + 1 - self.seq0) * self.plant_substeps())
         if due > self.substeps_done:
@@ -147,9 +147,8 @@ class PlantNode:
             return  # stale or duplicate SYNC: ignore (counted by the controller's side)
         if not self.started:
             self.started = True
-            self.t0_wall = time.perf_counter()
             self.seq0 = seq
-            self.sync_origin = self.t0_wall if arrival is None else arrival
+            self.sync_origin = time.perf_counter() if arrival is None else arrival
             self.substeps_done = 0
             if self.lockstep and seq > 0:
                 self.plant.advance(self.plant_substeps() * seq)
