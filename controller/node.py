@@ -217,7 +217,7 @@ class ControllerNode:
                 "seq", "t", "x", "y", "theta", "P", "v", "omega", "gyro_bias", "valid",
                 "predict_only")),
             "internal": ch("/control/internal"),
-            # the cycle's gyro update as a row; pose fixes (20 Hz, 3-d) as messages
+            # the cycle's gyro update as a row; pose fixes as messages
             "innovation": row("/estimator/innovation", (
                 "seq", "t", "innovation[1]", "S[1]", "nis", "accepted"),
                 constants={"sensor": "gyro"}),
@@ -230,9 +230,9 @@ class ControllerNode:
                       constants={"parent_frame_id": "world", "child_frame_id": "base_link"}),
             "scene": ch("/scene/reference_path", "foxglove.SceneUpdate"),
         }
-        #: the rows of every cycle, written in one call
-        self._cycle_rows = log.row_group(
-            [self._ch[name] for name in ("cycle", "reference", "state", "command")])
+        #: a cycle's rows go in one call: the row group of each (with internals, with the gyro
+        #: update) that occurred
+        self._cycle_rows: dict[tuple[bool, bool], int] = {}
 
     # -- time --------------------------------------------------------------------------
 
@@ -578,7 +578,7 @@ class ControllerNode:
         ch = self._ch
         if self.lockstep:  # no wall clock in a lock-step log: it must be reproducible
             period = lateness = compute = sensor_wait = latency = 0.0
-        self.log.write_rows(self._cycle_rows, ns, (
+        values: tuple[Any, ...] = (
             # /control/cycle
             k, t, period * 1e6, lateness * 1e6, compute * 1e6, sensor_wait * 1e6,
             latency * 1e6, missed > 0, missed, cmd.tau1, cmd.tau2,
@@ -589,22 +589,34 @@ class ControllerNode:
             k, t, est.x, est.y, est.theta, *est.P, est.v, est.omega, est.gyro_bias, est.valid,
             est.predict_only,
             # /control/command
-            k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated))
+            k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated)
         diagnostics = cmd.diagnostics
+        internal = False
         if diagnostics:
             if not self._diagnostic_names:  # the first: the law's names make the row
                 self._diagnostic_names = tuple(diagnostics)
                 ch["internal"] = self.log.row_channel("/control/internal", ("seq", "t", *(
                     f"diagnostics.{name}" for name in self._diagnostic_names)))
-            if tuple(diagnostics) == self._diagnostic_names:
-                row(ch["internal"], ns, (k, t, *diagnostics.values()))
+            internal = tuple(diagnostics) == self._diagnostic_names
+            if internal:
+                values += (k, t, *diagnostics.values())
             else:  # a law whose names change from cycle to cycle: as messages
                 write(ch["internal"], ns, {"seq": k, "t": t, "diagnostics": diagnostics})
+        gyro = next((inn for inn in est.innovations if inn.sensor == "gyro"), None)
+        if gyro is not None:
+            values += (k, t, *gyro.innovation, *gyro.S, gyro.nis, gyro.accepted)
+        group = self._cycle_rows.get((internal, gyro is not None))
+        if group is None:
+            names = ["cycle", "reference", "state", "command"]
+            if internal:
+                names.append("internal")
+            if gyro is not None:
+                names.append("innovation")
+            group = self._cycle_rows[internal, gyro is not None] = self.log.row_group(
+                [ch[name] for name in names])
+        self.log.write_rows(group, ns, values)
         for inn in est.innovations:
-            if inn.sensor == "gyro":
-                row(ch["innovation"], ns, (k, t, *inn.innovation, *inn.S, inn.nis,
-                                           inn.accepted))
-            else:
+            if inn is not gyro:  # pose fixes (20 Hz, 3-d): as messages
                 write(ch["innovation"], ns, {
                     "seq": k, "t": t, "sensor": inn.sensor, "innovation": list(inn.innovation),
                     "S": list(inn.S), "nis": inn.nis, "accepted": inn.accepted})
