@@ -12,8 +12,9 @@ processes:
   :meth:`LogWriter.write_rows` packs the rows of several channels at one log time in one
   call (a controller cycle's four: ~3x cheaper than four calls right after a sleep);
 * :meth:`LogWriter.service`, called in the loop's idle time after the torques are sent,
-  serialises pending messages to JSON (orjson, about 1.5 us each) and copies the bytes into
-  a ring buffer in shared memory (a ``memcpy``, no system call); every :data:`SEND_BYTES` or
+  serialises pending messages to JSON (orjson, about 1.5 us each) and, every
+  :data:`PUT_BYTES` or :data:`PUT_INTERVAL_S`, copies the bytes into a ring buffer in
+  shared memory (a ``memcpy``, no system call); every :data:`SEND_BYTES` or
   :data:`SEND_INTERVAL_S` an 8-byte write on a *doorbell* pipe tells the sink how far the
   ring is filled. Handing the bytes down the pipe itself cost the loop 60-70 us a batch (the
   kernel allocates the pipe's pages), ~10 us when written every cycle;
@@ -25,8 +26,8 @@ processes:
 Chunks are closed every ``chunk_flush_s`` of *log* time or at :data:`CHUNK_BYTES`, whichever
 comes first, and the file is flushed to the OS after each chunk. The sink finishes the file
 (summary, index, footer) when the doorbell pipe closes, which also happens when the writing
-process is killed with SIGKILL: the ring outlives the writer, so everything ``service()``
-handed over is written and the file is indexed; only a killed sink leaves a torn file, whose
+process is killed with SIGKILL: the ring outlives the writer, so everything in it is
+written and the file is indexed; only a killed sink leaves a torn file, whose
 complete chunks a linear reader recovers (:func:`recover` rewrites it as a finished, indexed
 file). Chunk boundaries depend only on the messages, never on the wall clock or on how
 ``service()`` was scheduled, so the same sequence of ``write()`` calls gives a byte-identical
@@ -71,10 +72,15 @@ LIBRARY = f"wmr-hil {LIBRARY_IDENTIFIER}"
 #: Size of the ring buffer from the writer to its sink [bytes]: about 4 s of a controller's
 #: 1 kHz stream if the sink falls behind (past that, records wait in the writer's memory).
 RING_BYTES = 1 << 22
+#: Serialised records are copied into the ring once this many are waiting [bytes] ...
+PUT_BYTES = 1 << 12
+#: ... or once this long has passed since the last copy [s]: what a SIGKILL of the writer
+#: can lose on top of the messages not yet serialised (a copy of one cycle's records cost a
+#: controller ~6 us after the loop's sleep, of 4 KiB little more).
+PUT_INTERVAL_S = 0.01
 #: The sink is told about new records in the ring once this many are waiting [bytes] ...
 SEND_BYTES = 1 << 18
-#: ... or once this long has passed since it was last told [s]. A SIGKILL of the writer
-#: loses only the messages that :meth:`LogWriter.service` has not serialised yet.
+#: ... or once this long has passed since it was last told [s].
 SEND_INTERVAL_S = 0.2
 
 # Size of a Message record around its data: opcode, length, channel id, sequence,
@@ -264,11 +270,13 @@ class _Ring:
     def put(self, data: bytearray) -> int:
         """Copy as much of the start of ``data`` as fits; return how many bytes."""
         count = min(len(data), self.room())
-        start = self.head % self.size
-        first = min(count, self.size - start)
-        with memoryview(data) as view:
-            self._map[_RING_DATA + start:_RING_DATA + start + first] = view[:first]
-            self._map[_RING_DATA:_RING_DATA + count - first] = view[first:count]
+        start = _RING_DATA + self.head % self.size
+        first = min(count, _RING_DATA + self.size - start)
+        if first == len(data):  # all of it, in one piece: no slice of data to make
+            self._map[start:start + first] = data
+        else:
+            self._map[start:start + first] = data[:first]
+            self._map[_RING_DATA:_RING_DATA + count - first] = data[first:count]
         self.head += count
         return count
 
@@ -347,6 +355,7 @@ class LogWriter:
         self._out = bytearray()  # serialised records the ring has no room for yet
         self._unsent = 0  # messages in self._out
         self._last_send = 0.0  # perf_counter of the last doorbell
+        self._last_put = 0.0  # perf_counter of the last copy into the ring
         self._told = 0  # the ring head the sink was last told
         # row channel id -> (struct of the record with the values, payload size, layout)
         self._rows: dict[int, tuple[struct.Struct, int, bytes]] = {}
@@ -697,9 +706,14 @@ class LogWriter:
         self._unsent += 1
 
     def _send(self, *, block: bool) -> None:
-        """Move the serialised records into the ring (all of them when ``block``, waiting for
-        room); ring the doorbell when :data:`SEND_BYTES` or :data:`SEND_INTERVAL_S` is due."""
+        """Move the serialised records into the ring once :data:`PUT_BYTES` or
+        :data:`PUT_INTERVAL_S` is due (all of them when ``block``, waiting for room); ring
+        the doorbell when :data:`SEND_BYTES` or :data:`SEND_INTERVAL_S` is due."""
         ring, out = self._ring, self._out
+        now = time.perf_counter()
+        if not block and len(out) < PUT_BYTES and now - self._last_put < PUT_INTERVAL_S:
+            return
+        self._last_put = now
         while True:
             if out:
                 if len(out) > ring.room():
