@@ -98,8 +98,8 @@ _JSON_OPTIONS = orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY
 # Records in the stream to the sink: opcode, channel or schema id, a value (a message's log
 # time [ns], a channel's schema id), payload length [bytes], then the payload.
 _SINK_RECORD = struct.Struct("<BHqI")
-(_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW, _OP_ROW_GROUP,
- _OP_ROWS) = range(8)
+(_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW_GROUP,
+ _OP_ROWS) = range(7)
 # struct codes of a row's JSON Schema types (little-endian, no padding)
 _ROW_CODES = {"integer": "q", "number": "d", "boolean": "?"}
 # The sink's answer to a flush request on the status pipe.
@@ -358,7 +358,9 @@ class LogWriter:
         self._last_put = 0.0  # perf_counter of the last copy into the ring
         self._told = 0  # the ring head the sink was last told
         # row channel id -> (struct of the record with the values, payload size, layout)
-        self._rows: dict[int, tuple[struct.Struct, int, bytes]] = {}
+        # row channel id -> (struct codes of its values, layout as the sink receives it, id
+        # of the row group of it alone)
+        self._rows: dict[int, tuple[str, bytes, int]] = {}
         # row group id -> (struct of the record with all values, payload size, channel ids)
         self._groups: dict[int, tuple[struct.Struct, int, tuple[int, ...]]] = {}
         self._channel_ids: dict[str, int] = {}
@@ -474,13 +476,13 @@ class LogWriter:
         data = layout.to_bytes()
         known = self._rows.get(channel_id)
         if known is not None:
-            if known[2] != data:
+            if known[1] != data:
                 raise ValueError(f'Expected the row layout already registered for topic '
                                  f'"{topic}", but got another one')
             return channel_id
-        record = struct.Struct(_SINK_RECORD.format + layout.codes)
-        self._rows[channel_id] = (record, layout.struct.size, data)
+        self._rows[channel_id] = (layout.codes, data, 0)
         self._queue_record(_OP_ROW_LAYOUT, channel_id, 0, data)
+        self._rows[channel_id] = (layout.codes, data, self.row_group([channel_id]))
         return channel_id
 
     def write_row(self, channel_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
@@ -503,13 +505,7 @@ class LogWriter:
             self._check_open()
             raise ValueError(f"Expected a channel id from LogWriter.row_channel(), but got "
                              f"{channel_id!r}")
-        record, size, _ = row
-        try:
-            self._pending.append(record.pack(_OP_ROW, channel_id, log_time_ns, size, *values))
-        except struct.error as error:
-            raise TypeError(f'Cannot pack the row on "{self._channel_topics[channel_id]}" at '
-                            f"log time {log_time_ns} ns: "
-                            f"{self._pack_error(record, values, error)}") from None
+        self._queue_rows(row[2], log_time_ns, values)
 
     def row_group(self, channel_ids: Sequence[int]) -> int:
         """Register row channels written together at one log time (for :meth:`write_rows`);
@@ -529,8 +525,7 @@ class LogWriter:
         for group_id, (_, _, known) in self._groups.items():
             if known == members:
                 return group_id
-        codes = "".join(self._rows[ident][0].format[len(_SINK_RECORD.format):]
-                        for ident in members)
+        codes = "".join(self._rows[ident][0] for ident in members)
         group_id = len(self._groups) + 1
         record = struct.Struct(_SINK_RECORD.format + codes)
         self._groups[group_id] = (record, record.size - _SINK_RECORD.size, members)
@@ -552,18 +547,11 @@ class LogWriter:
         TypeError
             As :meth:`write_row`; nothing is queued.
         """
-        group = self._groups.get(group_id)
-        if group is None or self._closed:
+        if group_id not in self._groups or self._closed:
             self._check_open()
             raise ValueError(f"Expected a group id from LogWriter.row_group(), but got "
                              f"{group_id!r}")
-        record, size, members = group
-        try:
-            self._pending.append(record.pack(_OP_ROWS, group_id, log_time_ns, size, *values))
-        except struct.error as error:
-            topics = ", ".join(self._channel_topics[ident] for ident in members)
-            raise TypeError(f"Cannot pack the rows on {topics} at log time {log_time_ns} ns: "
-                            f"{self._pack_error(record, values, error)}") from None
+        self._queue_rows(group_id, log_time_ns, values)
 
     def write(self, channel_id: int, log_time_ns: int, message: dict[str, Any]) -> None:
         """Queue ``message`` on ``channel_id`` at ``log_time_ns`` [ns] (also its publish time).
@@ -677,11 +665,18 @@ class LogWriter:
     ) -> None:
         self.close()
 
-    @staticmethod
-    def _pack_error(record: struct.Struct, values: tuple[Any, ...], error: struct.error) -> str:
-        count = len(record.format) - len(_SINK_RECORD.format)  # one code a value
-        return (f"expected {count} values, got {len(values)}" if len(values) != count
-                else str(error))
+    def _queue_rows(self, group_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+        """Pack and queue the values of a row group's messages (nothing if they do not fit)."""
+        record, size, members = self._groups[group_id]
+        try:
+            self._pending.append(record.pack(_OP_ROWS, group_id, log_time_ns, size, *values))
+        except struct.error as error:
+            count = len(record.format) - len(_SINK_RECORD.format)  # one code a value
+            reason = (f"expected {count} values, got {len(values)}" if len(values) != count
+                      else str(error))
+            topics = ", ".join(f'"{self._channel_topics[ident]}"' for ident in members)
+            raise TypeError(f"Cannot pack the row{'s' if len(members) > 1 else ''} on {topics} "
+                            f"at log time {log_time_ns} ns: {reason}") from None
 
     def _check_open(self) -> None:
         if self._closed:
@@ -841,8 +836,6 @@ class _LogSink:
                 self._add_message(channel_id, value,
                                   encode_message(layout.message(payload[start:end])))
                 start = end
-        elif op == _OP_ROW:
-            self._add_message(ident, value, encode_message(self._layouts[ident].message(payload)))
         elif op == _OP_MESSAGE:
             self._add_message(ident, value, payload)
         elif op == _OP_ROW_LAYOUT:

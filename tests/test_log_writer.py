@@ -322,7 +322,7 @@ def test_row_groups_give_the_same_bytes_as_their_rows_one_by_one(tmp_path: Path)
                 rows.write_row(channels[topic], seq * 1_000_000, row)
                 values += row
             group.write_rows(group_id, seq * 1_000_000, tuple(values))
-        with pytest.raises(TypeError, match="/control/cycle, .*expected 41 values, got 40"):
+        with pytest.raises(TypeError, match='rows on "/control/cycle", .*expected 41 values, got 40'):
             group.write_rows(group_id, 0, tuple(values[:-1]))
         with pytest.raises(ValueError, match="row_group"):
             group.write_rows(group_id + 1, 0, tuple(values))
