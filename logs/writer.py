@@ -642,9 +642,12 @@ class LogWriter:
                     self._serialise(self._pending.popleft())
                 except TypeError as error:
                     first_error = first_error or error
-            with contextlib.suppress(LogFileError):  # a dead sink is reported below
+            raised = self._failure_raised
+            try:
                 self._send(block=True)
                 self._ring_doorbell(block=True)
+            except LogFileError:  # a dead sink: reported below, unless it was already
+                self._failure_raised = raised
         finally:
             os.close(self._doorbell)
             failure = self._sink_failure()

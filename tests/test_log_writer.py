@@ -625,6 +625,17 @@ def test_a_dead_sink_is_a_one_line_log_file_error_not_a_hang(tmp_path: Path) -> 
     writer.close()  # safe to call again
 
 
+def test_close_reports_a_sink_that_died_since_the_last_service(tmp_path: Path) -> None:
+    writer = LogWriter(tmp_path / "run.mcap")
+    channel = writer.channel("/bus/heartbeat")
+    writer.write(channel, 0, {"t": 0.0, "node": 1, "state": 2, "error": 0})
+    writer.service(1.0)
+    os.kill(writer.sink_pid, signal.SIGKILL)
+    time.sleep(0.2)  # dead before the writer next talks to it
+    with pytest.raises(LogFileError, match="killed by signal 9"):
+        writer.close()
+
+
 def test_the_sink_ignores_ctrl_c_and_the_writer_still_finishes_the_file(
         tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
