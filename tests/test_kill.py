@@ -77,14 +77,17 @@ def test_controller_killed_the_drives_are_at_zero_torque_within_watchdog_plus_on
     off = {}
     for _, _, event in read_messages(path, topics=["/events"]):
         if event["name"].endswith(".watchdog"):
-            match = re.search(r"torque off at plant time ([0-9.]+) s", event["message"])
+            match = re.search(r"the last at plant time ([0-9.]+) s\): torque off at plant "
+                              r"time ([0-9.]+) s", event["message"])
             assert match, event["message"]
-            off[event["name"]] = float(match.group(1))
+            off[event["name"]] = (float(match.group(1)), float(match.group(2)))
     assert set(off) == {"drive_left.watchdog", "drive_right.watchdog"}
     substep = PERIOD_S / 10  # the plant's finest time step bounds the rounding
-    for name, t_off in off.items():
+    for name, (t_last, t_off) in off.items():
         assert t_off - last_sync_t <= DRIVE_WATCHDOG_S + PERIOD_S + substep, name
-        assert t_off - last_sync_t >= DRIVE_WATCHDOG_S - PERIOD_S, name  # not spurious
+        # not spurious: a watchdog after the last command the controller sent
+        assert DRIVE_WATCHDOG_S - substep <= t_off - t_last <= DRIVE_WATCHDOG_S + substep, name
+        assert t_last >= last_sync_t - 2 * PERIOD_S, name
     states = read_topic_table(path, "/drives/state")
     last_state = dict(zip(states["node"].tolist(), states["state"].tolist()))
     assert last_state[NodeId.DRIVE_LEFT] == last_state[NodeId.DRIVE_RIGHT] == NodeState.FAULT
