@@ -322,7 +322,8 @@ def test_row_groups_give_the_same_bytes_as_their_rows_one_by_one(tmp_path: Path)
                 rows.write_row(channels[topic], seq * 1_000_000, row)
                 values += row
             group.write_rows(group_id, seq * 1_000_000, tuple(values))
-        with pytest.raises(TypeError, match='rows on "/control/cycle", .*expected 41 values, got 40'):
+        with pytest.raises(TypeError,
+                           match='rows on "/control/cycle", .*expected 41 values, got 40'):
             group.write_rows(group_id, 0, tuple(values[:-1]))
         with pytest.raises(ValueError, match="row_group"):
             group.write_rows(group_id + 1, 0, tuple(values))
@@ -362,7 +363,8 @@ def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
                                                          "accepted"), constants={"sensor": "a"})
         with pytest.raises(ValueError, match='row array "P", but got 2$'):
             writer.row_channel("/estimator/state", ("seq", "t", "x", "y", "theta", "P[2]"))
-        with pytest.raises(ValueError, match='array for row field "seq\\[2\\]", but its type is int'):
+        with pytest.raises(ValueError,
+                           match='array for row field "seq\\[2\\]", but its type is int'):
             writer.row_channel("/control/command", ("seq[2]", *fields[1:]), constants=constants)
         channel = writer.row_channel("/control/command", fields, constants=constants)
         assert writer.row_channel("/control/command", fields, constants=constants) == channel
