@@ -595,14 +595,16 @@ class ControllerNode:
         if diagnostics:
             if not self._diagnostic_names:  # the first: the law's names make the row
                 self._diagnostic_names = tuple(diagnostics)
-                ch["internal"] = self.log.row_channel("/control/internal", ("seq", "t", *(
+                self.log.row_channel("/control/internal", ("seq", "t", *(
                     f"diagnostics.{name}" for name in self._diagnostic_names)))
             internal = tuple(diagnostics) == self._diagnostic_names
             if internal:
                 values += (k, t, *diagnostics.values())
             else:  # a law whose names change from cycle to cycle: as messages
                 write(ch["internal"], ns, {"seq": k, "t": t, "diagnostics": diagnostics})
-        gyro = next((inn for inn in est.innovations if inn.sensor == "gyro"), None)
+        # the cycle's gyro update comes first, if there is one (Estimate.innovations)
+        innovations = est.innovations
+        gyro = innovations[0] if innovations and innovations[0].sensor == "gyro" else None
         if gyro is not None:
             values += (k, t, *gyro.innovation, *gyro.S, gyro.nis, gyro.accepted)
         group = self._cycle_rows.get((internal, gyro is not None))
@@ -615,7 +617,7 @@ class ControllerNode:
             group = self._cycle_rows[internal, gyro is not None] = self.log.row_group(
                 [ch[name] for name in names])
         self.log.write_rows(group, ns, values)
-        for inn in est.innovations:
+        for inn in innovations:
             if inn is not gyro:  # pose fixes (20 Hz, 3-d): as messages
                 write(ch["innovation"], ns, {
                     "seq": k, "t": t, "sensor": inn.sensor, "innovation": list(inn.innovation),

@@ -358,9 +358,10 @@ class LogWriter:
         self._last_put = 0.0  # perf_counter of the last copy into the ring
         self._told = 0  # the ring head the sink was last told
         # row channel id -> (struct of the record with the values, payload size, layout)
-        # row channel id -> (struct codes of its values, layout as the sink receives it, id
-        # of the row group of it alone)
-        self._rows: dict[int, tuple[str, bytes, int]] = {}
+        # row channel id -> (struct codes of its values, layout as the sink receives it)
+        self._rows: dict[int, tuple[str, bytes]] = {}
+        # row channel id -> the row group of it alone (write_row)
+        self._row_groups: dict[int, int] = {}
         # row group id -> (struct of the record with all values, payload size, channel ids)
         self._groups: dict[int, tuple[struct.Struct, int, tuple[int, ...]]] = {}
         self._channel_ids: dict[str, int] = {}
@@ -480,9 +481,9 @@ class LogWriter:
                 raise ValueError(f'Expected the row layout already registered for topic '
                                  f'"{topic}", but got another one')
             return channel_id
-        self._rows[channel_id] = (layout.codes, data, 0)
+        self._rows[channel_id] = (layout.codes, data)
         self._queue_record(_OP_ROW_LAYOUT, channel_id, 0, data)
-        self._rows[channel_id] = (layout.codes, data, self.row_group([channel_id]))
+        self._row_groups[channel_id] = self.row_group([channel_id])
         return channel_id
 
     def write_row(self, channel_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
@@ -500,12 +501,12 @@ class LogWriter:
             If a value does not fit its field (a string for a number, a float for an
             integer) or their number is wrong; nothing is queued.
         """
-        row = self._rows.get(channel_id)
-        if row is None or self._closed:
+        group_id = self._row_groups.get(channel_id)
+        if group_id is None or self._closed:
             self._check_open()
             raise ValueError(f"Expected a channel id from LogWriter.row_channel(), but got "
                              f"{channel_id!r}")
-        self._queue_rows(row[2], log_time_ns, values)
+        self._queue_rows(group_id, log_time_ns, values)
 
     def row_group(self, channel_ids: Sequence[int]) -> int:
         """Register row channels written together at one log time (for :meth:`write_rows`);
