@@ -217,10 +217,13 @@ class ControllerNode:
                 "seq", "t", "x", "y", "theta", "P", "v", "omega", "gyro_bias", "valid",
                 "predict_only")),
             "internal": ch("/control/internal"),
-            # the cycle's gyro update as a row; pose fixes as messages
+            # one topic, a row layout for each sensor's dimension
             "innovation": row("/estimator/innovation", (
                 "seq", "t", "innovation[1]", "S[1]", "nis", "accepted"),
                 constants={"sensor": "gyro"}),
+            "pose_innovation": row("/estimator/innovation", (
+                "seq", "t", "innovation[3]", "S[9]", "nis", "accepted"),
+                constants={"sensor": "pose"}),
             "heartbeat": ch("/bus/heartbeat"), "reject": ch("/bus/rejections"),
             "pose_est": row("/pose/estimate", POSE_ROW, schema_name="foxglove.PoseInFrame",
                             constants={"frame_id": "world"}),
@@ -231,8 +234,9 @@ class ControllerNode:
             "scene": ch("/scene/reference_path", "foxglove.SceneUpdate"),
         }
         #: a cycle's rows go in one call: the row group of each (with internals, with the gyro
-        #: update) that occurred
-        self._cycle_rows: dict[tuple[bool, bool], int] = {}
+        #: update, the number of innovations, with the Foxglove poses, with the estimated pose
+        #: among them) that occurred
+        self._cycle_rows: dict[tuple[bool, bool, int, bool, bool], int] = {}
 
     # -- time --------------------------------------------------------------------------
 
@@ -428,7 +432,9 @@ class ControllerNode:
             self.stats.skipped += missed
             if missed:
                 self.stats.deadline_misses += 1
-            t_log, cpu_log = time.perf_counter(), time.thread_time()
+            # the wall time leaves out the CPU clock's reads (a system call, 1.5-3 us each)
+            cpu_log = time.thread_time()
+            t_log = time.perf_counter()
             self._log_cycle(k, t, ref, est, cmd, sent, wake - deadline,
                             (wake - prev_wake) if prev_wake is not None else self.period_s,
                             sensor_wait, t_done - t_sensors, t_done - t_sync, missed)
@@ -451,7 +457,8 @@ class ControllerNode:
                 # or growing without bound; the slots this costs are skipped and counted
                 budget = max(budget, 0.005)
             if budget > 0.0:
-                t_log, cpu_log = time.perf_counter(), time.thread_time()
+                cpu_log = time.thread_time()
+                t_log = time.perf_counter()
                 self.log.service(budget)
                 log_s += time.perf_counter() - t_log
                 log_cpu_s += time.thread_time() - cpu_log
@@ -574,7 +581,6 @@ class ControllerNode:
                    sensor_wait: float, compute: float, latency: float, missed: int) -> None:
         ns = self.log_time_ns(k)
         write = self.log.write
-        row = self.log.write_row
         ch = self._ch
         if self.lockstep:  # no wall clock in a lock-step log: it must be reproducible
             period = lateness = compute = sensor_wait = latency = 0.0
@@ -595,39 +601,36 @@ class ControllerNode:
         if diagnostics:
             if not self._diagnostic_names:  # the first: the law's names make the row
                 self._diagnostic_names = tuple(diagnostics)
-                self.log.row_channel("/control/internal", ("seq", "t", *(
+                ch["internal_row"] = self.log.row_channel("/control/internal", ("seq", "t", *(
                     f"diagnostics.{name}" for name in self._diagnostic_names)))
             internal = tuple(diagnostics) == self._diagnostic_names
             if internal:
                 values += (k, t, *diagnostics.values())
             else:  # a law whose names change from cycle to cycle: as messages
                 write(ch["internal"], ns, {"seq": k, "t": t, "diagnostics": diagnostics})
-        # the cycle's gyro update comes first, if there is one (Estimate.innovations)
+        # the cycle's gyro update comes first, if there is one; then the pose fixes applied
+        # (Estimate.innovations)
         innovations = est.innovations
-        gyro = innovations[0] if innovations and innovations[0].sensor == "gyro" else None
-        if gyro is not None:
-            values += (k, t, *gyro.innovation, *gyro.S, gyro.nis, gyro.accepted)
-        group = self._cycle_rows.get((internal, gyro is not None))
-        if group is None:
-            names = ["cycle", "reference", "state", "command"]
-            if internal:
-                names.append("internal")
-            if gyro is not None:
-                names.append("innovation")
-            group = self._cycle_rows[internal, gyro is not None] = self.log.row_group(
-                [ch[name] for name in names])
-        self.log.write_rows(group, ns, values)
+        gyro = bool(innovations) and innovations[0].sensor == "gyro"
         for inn in innovations:
-            if inn is not gyro:  # pose fixes (20 Hz, 3-d): as messages
-                write(ch["innovation"], ns, {
-                    "seq": k, "t": t, "sensor": inn.sensor, "innovation": list(inn.innovation),
-                    "S": list(inn.S), "nis": inn.nis, "accepted": inn.accepted})
-        if k % FOXGLOVE_EVERY == 0:
+            values += (k, t, *inn.innovation, *inn.S, inn.nis, inn.accepted)
+        fox = k % FOXGLOVE_EVERY == 0
+        if fox:  # the Foxglove poses, decimated
             if est.valid:
                 pose = planar_pose_values(ns, est.x, est.y, est.theta)
-                row(ch["pose_est"], ns, pose)
-                row(ch["tf"], ns, pose)
-            row(ch["pose_ref"], ns, planar_pose_values(ns, ref.x_m, ref.y_m, ref.theta))
+                values += pose + pose  # /pose/estimate, /tf
+            values += planar_pose_values(ns, ref.x_m, ref.y_m, ref.theta)
+        key = (internal, gyro, len(innovations), fox, fox and est.valid)
+        group = self._cycle_rows.get(key)
+        if group is None:
+            names = ["cycle", "reference", "state", "command"]
+            names += ["internal_row"] if internal else []
+            names += ["innovation"] if gyro else []
+            names += ["pose_innovation"] * (len(innovations) - gyro)
+            names += ["pose_est", "tf"] if key[4] else []
+            names += ["pose_ref"] if fox else []
+            group = self._cycle_rows[key] = self.log.row_group([ch[name] for name in names])
+        self.log.write_rows(group, ns, values)
 
     def _log_reference_path(self) -> None:
         total = self.cycles * self.period_s

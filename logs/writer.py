@@ -95,9 +95,13 @@ _MCAP_CHUNK_SIZE = 1 << 62
 #: orjson options: keys sorted (canonical bytes), numpy scalars and arrays accepted.
 _JSON_OPTIONS = orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
-# Records in the stream to the sink: opcode, channel or schema id, a value (a message's log
-# time [ns], a channel's schema id), payload length [bytes], then the payload.
-_SINK_RECORD = struct.Struct("<BHqI")
+# Records in the stream to the sink: opcode, the id of a channel, schema, row or row group, a
+# value (a message's log time [ns], a channel's schema id, a row's channel id), payload
+# length [bytes], then the payload.
+_SINK_RECORD = struct.Struct("<BIqI")
+# Row and row group ids count on from here: never an MCAP channel id (uint16), so that one
+# passed for another is refused.
+_FIRST_ROW_ID = 1 << 16
 (_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW_GROUP,
  _OP_ROWS) = range(7)
 # struct codes of a row's JSON Schema types (little-endian, no padding)
@@ -357,13 +361,15 @@ class LogWriter:
         self._last_send = 0.0  # perf_counter of the last doorbell
         self._last_put = 0.0  # perf_counter of the last copy into the ring
         self._told = 0  # the ring head the sink was last told
-        # row channel id -> (struct of the record with the values, payload size, layout)
-        # row channel id -> (struct codes of its values, layout as the sink receives it)
-        self._rows: dict[int, tuple[str, bytes]] = {}
-        # row channel id -> the row group of it alone (write_row)
+        # row id -> (channel id, struct codes of its values)
+        self._rows: dict[int, tuple[int, str]] = {}
+        # (channel id, layout as the sink receives it) -> row id
+        self._row_ids: dict[tuple[int, bytes], int] = {}
+        # row id -> the row group of it alone (write_row)
         self._row_groups: dict[int, int] = {}
-        # row group id -> (struct of the record with all values, payload size, channel ids)
+        # row group id -> (struct of the record with all values, payload size, row ids)
         self._groups: dict[int, tuple[struct.Struct, int, tuple[int, ...]]] = {}
+        self._next_row_id = _FIRST_ROW_ID  # for rows and row groups
         self._channel_ids: dict[str, int] = {}
         self._channel_schemas: dict[int, str] = {}
         self._channel_topics: dict[int, str] = {}
@@ -449,7 +455,11 @@ class LogWriter:
     def row_channel(self, topic: str, fields: Sequence[str], *,
                     constants: Mapping[str, Any] | None = None,
                     schema_name: str | None = None) -> int:
-        """Register ``topic`` (as :meth:`channel`) for :meth:`write_row`; return its channel id.
+        """Register a row layout of ``topic`` (its channel as :meth:`channel`) for
+        :meth:`write_row`; return its row id (not a channel id).
+
+        A topic may have several layouts, such as innovations of sensors of different
+        dimensions on one channel; the same layout again returns the same id.
 
         Parameters
         ----------
@@ -466,8 +476,7 @@ class LogWriter:
         Raises
         ------
         ValueError
-            As :meth:`channel`; if the fields do not cover the schema exactly once, or the
-            topic is already a row channel with another layout.
+            As :meth:`channel`; if the fields do not cover the schema exactly once.
         TypeError
             If a constant is not JSON-serialisable.
         """
@@ -475,19 +484,17 @@ class LogWriter:
         layout = _RowLayout.from_schema(SCHEMAS[self._channel_schemas[channel_id]].definition,
                                         fields, constants or {})
         data = layout.to_bytes()
-        known = self._rows.get(channel_id)
-        if known is not None:
-            if known[1] != data:
-                raise ValueError(f'Expected the row layout already registered for topic '
-                                 f'"{topic}", but got another one')
-            return channel_id
-        self._rows[channel_id] = (layout.codes, data)
-        self._queue_record(_OP_ROW_LAYOUT, channel_id, 0, data)
-        self._row_groups[channel_id] = self.row_group([channel_id])
-        return channel_id
+        row_id = self._row_ids.get((channel_id, data))
+        if row_id is not None:
+            return row_id
+        row_id = self._row_ids[channel_id, data] = self._new_row_id()
+        self._rows[row_id] = (channel_id, layout.codes)
+        self._queue_record(_OP_ROW_LAYOUT, row_id, channel_id, data)
+        self._row_groups[row_id] = self.row_group([row_id])
+        return row_id
 
-    def write_row(self, channel_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
-        """Queue one message of a row channel at ``log_time_ns`` [ns]: ``values`` in the
+    def write_row(self, row_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+        """Queue one message of a row layout at ``log_time_ns`` [ns]: ``values`` in the
         order of its fields (see :meth:`row_channel`).
 
         Cheaper than :meth:`write` (one ``struct`` call; the sink builds the JSON), for
@@ -496,20 +503,20 @@ class LogWriter:
         Raises
         ------
         ValueError
-            If the log is closed or ``channel_id`` was not returned by :meth:`row_channel`.
+            If the log is closed or ``row_id`` was not returned by :meth:`row_channel`.
         TypeError
             If a value does not fit its field (a string for a number, a float for an
             integer) or their number is wrong; nothing is queued.
         """
-        group_id = self._row_groups.get(channel_id)
+        group_id = self._row_groups.get(row_id)
         if group_id is None or self._closed:
             self._check_open()
-            raise ValueError(f"Expected a channel id from LogWriter.row_channel(), but got "
-                             f"{channel_id!r}")
+            raise ValueError(f"Expected a row id from LogWriter.row_channel(), but got "
+                             f"{row_id!r}")
         self._queue_rows(group_id, log_time_ns, values)
 
-    def row_group(self, channel_ids: Sequence[int]) -> int:
-        """Register row channels written together at one log time (for :meth:`write_rows`);
+    def row_group(self, row_ids: Sequence[int]) -> int:
+        """Register row layouts written together at one log time (for :meth:`write_rows`);
         return the group's id.
 
         Raises
@@ -518,20 +525,20 @@ class LogWriter:
             If the log is closed, or an id was not returned by :meth:`row_channel`.
         """
         self._check_open()
-        unknown = [ident for ident in channel_ids if ident not in self._rows]
-        if unknown or not channel_ids:
-            raise ValueError(f"Expected channel ids from LogWriter.row_channel(), but got "
-                             f"{list(channel_ids)!r}")
-        members = tuple(channel_ids)
+        unknown = [ident for ident in row_ids if ident not in self._rows]
+        if unknown or not row_ids:
+            raise ValueError(f"Expected row ids from LogWriter.row_channel(), but got "
+                             f"{list(row_ids)!r}")
+        members = tuple(row_ids)
         for group_id, (_, _, known) in self._groups.items():
             if known == members:
                 return group_id
-        codes = "".join(self._rows[ident][0] for ident in members)
-        group_id = len(self._groups) + 1
+        codes = "".join(self._rows[ident][1] for ident in members)
+        group_id = self._new_row_id()
         record = struct.Struct(_SINK_RECORD.format + codes)
         self._groups[group_id] = (record, record.size - _SINK_RECORD.size, members)
         self._queue_record(_OP_ROW_GROUP, group_id, 0,
-                           struct.pack(f"<{len(members)}H", *members))
+                           struct.pack(f"<{len(members)}I", *members))
         return group_id
 
     def write_rows(self, group_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
@@ -673,14 +680,21 @@ class LogWriter:
         """Pack and queue the values of a row group's messages (nothing if they do not fit)."""
         record, size, members = self._groups[group_id]
         try:
-            self._pending.append(record.pack(_OP_ROWS, group_id, log_time_ns, size, *values))
+            packed = record.pack(_OP_ROWS, group_id, log_time_ns, size, *values)
         except struct.error as error:
             count = len(record.format) - len(_SINK_RECORD.format)  # one code a value
             reason = (f"expected {count} values, got {len(values)}" if len(values) != count
                       else str(error))
-            topics = ", ".join(f'"{self._channel_topics[ident]}"' for ident in members)
+            topics = ", ".join(f'"{self._channel_topics[self._rows[ident][0]]}"'
+                               for ident in members)
             raise TypeError(f"Cannot pack the row{'s' if len(members) > 1 else ''} on {topics} "
                             f"at log time {log_time_ns} ns: {reason}") from None
+        self._pending.append(packed)
+
+    def _new_row_id(self) -> int:
+        row_id = self._next_row_id
+        self._next_row_id += 1
+        return row_id
 
     def _check_open(self) -> None:
         if self._closed:
@@ -790,7 +804,7 @@ class _LogSink:
         self._stream = stream
         self._chunk_flush_ns = chunk_flush_ns
         self._sequences: dict[int, int] = {}
-        self._layouts: dict[int, _RowLayout] = {}
+        self._layouts: dict[int, tuple[int, _RowLayout]] = {}  # row id -> (channel id, layout)
         self._groups: dict[int, tuple[int, ...]] = {}
         self._chunk_start_ns: int | None = None
         self._chunk_bytes = 0
@@ -834,8 +848,8 @@ class _LogSink:
     def _apply(self, op: int, ident: int, value: int, payload: bytes, status: int) -> None:
         if op == _OP_ROWS:
             start = 0
-            for channel_id in self._groups[ident]:
-                layout = self._layouts[channel_id]
+            for row_id in self._groups[ident]:
+                channel_id, layout = self._layouts[row_id]
                 end = start + layout.struct.size
                 self._add_message(channel_id, value,
                                   encode_message(layout.message(payload[start:end])))
@@ -843,9 +857,9 @@ class _LogSink:
         elif op == _OP_MESSAGE:
             self._add_message(ident, value, payload)
         elif op == _OP_ROW_LAYOUT:
-            self._layouts[ident] = _RowLayout.from_bytes(payload)
+            self._layouts[ident] = (value, _RowLayout.from_bytes(payload))
         elif op == _OP_ROW_GROUP:
-            self._groups[ident] = struct.unpack(f"<{len(payload) // 2}H", payload)
+            self._groups[ident] = struct.unpack(f"<{len(payload) // 4}I", payload)
         elif op == _OP_SCHEMA:
             name, _, data = payload.partition(b"\0")
             if self._mcap.register_schema(name.decode(), SCHEMA_ENCODING, data) != ident:

@@ -291,16 +291,22 @@ ROW_TOPICS = ["/plant/truth", "/control/cycle", "/control/reference", "/control/
 
 
 def test_rows_give_the_same_bytes_as_the_messages_they_stand_for(tmp_path: Path) -> None:
+    row_ids: set[int] = set()
     with LogWriter(tmp_path / "dicts.mcap") as dicts, LogWriter(tmp_path / "rows.mcap") as rows:
         for seq in range(300):
-            for topic in ROW_TOPICS:
-                message = sample_messages(seq)[topic]
+            gyro = {"seq": seq, "t": seq * 1e-3, "sensor": "gyro", "innovation": [0.1 * seq],
+                    "S": [2.0 + seq], "nis": 0.5, "accepted": seq % 7 > 0}
+            # a second layout of one topic (another sensor's dimension): the same channel
+            for topic, message in [*((topic, sample_messages(seq)[topic]) for topic in ROW_TOPICS),
+                                   ("/estimator/innovation", gyro)]:
                 fields, values, constants = row_form(topic, message)
                 dicts.write(dicts.channel(topic), seq * 1_000_000, message)
-                channel = rows.row_channel(topic, fields, constants=constants)
-                rows.write_row(channel, seq * 1_000_000, values)
+                row_id = rows.row_channel(topic, fields, constants=constants)
+                rows.write_row(row_id, seq * 1_000_000, values)
+                row_ids.add(row_id)
             rows.service(1.0)
             dicts.service(1.0)
+    assert len(row_ids) == len(ROW_TOPICS) + 1
     assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "dicts.mcap").read_bytes()
     validate_log(tmp_path / "rows.mcap")
 
@@ -366,16 +372,20 @@ def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
         with pytest.raises(ValueError,
                            match='array for row field "seq\\[2\\]", but its type is int'):
             writer.row_channel("/control/command", ("seq[2]", *fields[1:]), constants=constants)
-        channel = writer.row_channel("/control/command", fields, constants=constants)
-        assert writer.row_channel("/control/command", fields, constants=constants) == channel
-        with pytest.raises(ValueError, match="another one"):
-            writer.row_channel("/control/command", fields, constants={"controller": "x"})
+        row_id = writer.row_channel("/control/command", fields, constants=constants)
+        assert writer.row_channel("/control/command", fields, constants=constants) == row_id
+        other = writer.row_channel("/control/command", fields, constants={"controller": "x"})
+        assert other != row_id
         with pytest.raises(TypeError, match="expected 7 values, got 6"):
-            writer.write_row(channel, 0, values[:-1])
+            writer.write_row(row_id, 0, values[:-1])
         with pytest.raises(TypeError, match='on "/control/command".*not an integer'):
-            writer.write_row(channel, 0, (0.5, *values[1:]))
-        with pytest.raises(ValueError, match="row_channel"):
-            writer.write_row(writer.channel("/bus/heartbeat"), 0, values)
+            writer.write_row(row_id, 0, (0.5, *values[1:]))
+        # row ids and channel ids never stand in for each other
+        for channel_id in (writer.channel("/bus/heartbeat"), writer.channel("/control/command")):
+            with pytest.raises(ValueError, match="row id from LogWriter.row_channel"):
+                writer.write_row(channel_id, 0, values)
+        with pytest.raises(ValueError, match="channel id from LogWriter.channel"):
+            writer.write(row_id, 0, sample_messages(0)["/control/command"])
         assert writer.backlog == 0  # nothing refused was queued
 
 
