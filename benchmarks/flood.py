@@ -3,7 +3,8 @@
 ``python -m benchmarks.flood rogue --port P`` is the rogue: a separate process on the same
 host-local bus (drivers.bus, hop limit 0) sending ``--rate`` frames/s of junk: unknown
 11-bit IDs, extended IDs, remote frames, wrong-DLC frames on every ID of the protocol and
-out-of-range values on our IDs (torque flags, node states, NMT commands). None of it is a
+out-of-range values on our IDs (torque flags, node states, NMT commands), and with every
+batch one datagram of random bytes that is no python-can frame at all. None of it is a
 valid frame of the protocol, so every receiver must reject and count all of it.
 ``--sync`` adds valid SYNC frames (1 per ms) and valid, enabled TORQUE frames, for the test
 that a disarmed plant never moves a wheel whatever it hears.
@@ -93,7 +94,9 @@ def run_rogue(port: int, rate_hz: float, duration_s: float, seed: int, sync: boo
                 msg = next(frames)
                 msg.channel = "wmr-rogue"
                 bus.send(msg)
-            sent += BATCH
+            # 0xc1 is the one byte msgpack never uses: no decoder can take it for a frame
+            bus._multicast.send(b"\xc1" + rng.bytes(int(rng.integers(0, 40))), None)
+            sent += BATCH + 1
             now = time.perf_counter()
             if sync and now >= next_sync:
                 for name, values in (("SYNC", {"seq": seq & 0xFFFF}),

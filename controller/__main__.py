@@ -16,7 +16,7 @@ from controller.estimator import PoseEKF
 from controller.laws import CONTROLLER_NAMES, make_controller
 from controller.node import ControllerNode, SafetyLimits, accepted_ids
 from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
-from drivers.bus import open_bus
+from drivers.bus import open_bus, undecodable_datagrams
 from drivers.cli import (
     add_run_arguments,
     load_run_robot,
@@ -152,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
                 update_run_json(folder, {"controller_stats": {
                     **node.stats_dict(),
                     "rejected_frames": dict(node.decoder.rejected + node.drives.rejected),
+                    "undecodable_datagrams": undecodable_datagrams(bus.bus),
                     "launch_to_first_sync_s": (first - launch) if first else None,
                     "estimator_rejected": dict(estimator.rejected),
                     "frames_sent": bus.sent, "frames_received": bus.received,

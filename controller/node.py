@@ -67,6 +67,9 @@ HEARTBEAT_S = 0.1
 FIX_BUDGET_S = 50e-6
 #: Foxglove pose/tf messages are written every this many cycles (the per-cycle topics have all)
 FOXGLOVE_EVERY = 10
+#: the loop's logging CPU time is measured on every this many cycles (prime to the periods
+#: of the Foxglove poses, the pose fixes and the heartbeats: a sample of every kind of cycle)
+LOG_CPU_EVERY = 7
 
 
 @dataclass
@@ -181,7 +184,8 @@ class ControllerNode:
         #: time the loop spends on logging per cycle (queueing the cycle's messages and
         #: serialising them in the slack), for run.json: a log cannot carry its own cost
         self.log_cost = DurationHistogram()
-        #: the same in CPU time of the loop's thread (without the time it was preempted)
+        #: the same in CPU time of the loop's thread (without the time it was preempted), on
+        #: every LOG_CPU_EVERY-th cycle; it includes about one read of the CPU clock
         self.log_cpu = DurationHistogram()
         self.heartbeats: dict[int, tuple[float, int, int]] = {}
         self.pending: dict[int, CycleSensors] = {}
@@ -432,14 +436,16 @@ class ControllerNode:
             self.stats.skipped += missed
             if missed:
                 self.stats.deadline_misses += 1
-            # the wall time leaves out the CPU clock's reads (a system call, 1.5-3 us each)
-            cpu_log = time.thread_time()
+            # the CPU clock is a system call (1.5-3 us): read on every LOG_CPU_EVERY-th cycle,
+            # outside the wall time
+            sample_cpu = k % LOG_CPU_EVERY == 0
+            cpu_log = time.thread_time() if sample_cpu else 0.0
             t_log = time.perf_counter()
             self._log_cycle(k, t, ref, est, cmd, sent, wake - deadline,
                             (wake - prev_wake) if prev_wake is not None else self.period_s,
                             sensor_wait, t_done - t_sensors, t_done - t_sync, missed)
             log_s = time.perf_counter() - t_log
-            log_cpu_s = time.thread_time() - cpu_log
+            log_cpu_s = time.thread_time() - cpu_log if sample_cpu else 0.0
             prev_wake = wake
             self.pending.pop(k, None)
             self._check_safety(k, wheels, sensor_wait)
@@ -457,15 +463,17 @@ class ControllerNode:
                 # or growing without bound; the slots this costs are skipped and counted
                 budget = max(budget, 0.005)
             if budget > 0.0:
-                cpu_log = time.thread_time()
+                cpu_log = time.thread_time() if sample_cpu else 0.0
                 t_log = time.perf_counter()
                 self.log.service(budget)
                 log_s += time.perf_counter() - t_log
-                log_cpu_s += time.thread_time() - cpu_log
+                if sample_cpu:
+                    log_cpu_s += time.thread_time() - cpu_log
                 if gc_disabled and time.perf_counter() < self.clock.deadline(nxt) - 5e-4:
                     gc.collect(0)
             self.log_cost.add(log_s)
-            self.log_cpu.add(log_cpu_s)
+            if sample_cpu:
+                self.log_cpu.add(log_cpu_s)
             k = nxt
         self.safe_stop("run completed")
         return self.stats

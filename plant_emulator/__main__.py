@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from drivers import protocol
-from drivers.bus import open_bus
+from drivers.bus import open_bus, undecodable_datagrams
 from drivers.cli import (
     add_run_arguments,
     parse_pose,
@@ -117,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
                 update_run_json(folder, {"plant_stats": {
                     "frames_accepted": node.decoder.accepted,
                     "rejected_frames": dict(node.decoder.rejected), "frames_sent": bus.sent,
+                    "undecodable_datagrams": undecodable_datagrams(bus.bus),
                     "plant_time_s": plant.t, "process": process_usage(),
                     "faults_injected": dict(getattr(bus, "injected", {}))}})
                 for level, name, text in plant.pop_events():  # e.g. the E-stop after the last SYNC

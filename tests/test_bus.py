@@ -7,7 +7,9 @@ import time
 from pathlib import Path
 
 import can
+import msgpack
 import pytest
+from can.interfaces.udp_multicast.utils import pack_message
 
 from drivers.bus import (DEFAULT_GROUP, HostLocalMulticastBus, add_bus_arguments,
                          kernel_has_socketcan, open_bus, resolve_bus)
@@ -85,6 +87,64 @@ def test_nodes_hear_each_other_but_not_their_own_frames(bus_port: int) -> None:
         assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x080, b"\x07\x00")]
         assert a.recv_all(0.05) == []
         assert a.echoes == 1 and a.received == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_frames_are_python_cans_own_datagrams_both_ways(bus_port: int) -> None:
+    ours = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)
+    raw = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)  # read as bytes, sent as bytes
+    try:
+        msg = can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False,
+                          channel="wmr-test", timestamp=1234.5)
+        before = time.time()
+        ours.send(msg)
+        data = raw._multicast.recv(1.0)[0]
+        assert data == pack_message(msg)
+        raw._multicast.send(pack_message(msg), None)
+        got = ours.recv(1.0)
+        assert got is not None and got.equals(msg, timestamp_delta=None)
+        # the kernel's receive time, on the wall clock
+        assert before <= got.timestamp <= time.time()
+    finally:
+        ours.shutdown()
+        raw.shutdown()
+
+
+def test_datagrams_that_are_not_frames_are_counted_and_skipped(bus_port: int) -> None:
+    bus = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)
+    rogue = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)
+    try:
+        junk = [b"", b"\x00\x01\x02", b"not msgpack \xc1", msgpack.packb(7),
+                msgpack.packb({"arbitration_id": 1, "bogus": 2}),
+                msgpack.packb({"arbitration_id": -5, "data": b""})]
+        for datagram in junk:
+            rogue._multicast.send(datagram, None)
+        rogue.send(can.Message(arbitration_id=0x0C0, data=b"\x01", is_extended_id=False))
+        got = bus.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x0C0
+        assert bus.undecodable == len(junk)
+        assert bus.recv(0.0) is None
+    finally:
+        bus.shutdown()
+        rogue.shutdown()
+
+
+def test_own_echoes_neither_end_a_drain_nor_a_wait_early(bus_port: int) -> None:
+    ns = parse("--bus-kwargs", f"port={bus_port}")
+    a, _ = open_bus(ns, role="a")
+    b, _ = open_bus(ns, role="b")
+    try:
+        for i in range(3):  # a's own frames first in its socket, then b's
+            a.send(can.Message(arbitration_id=0x200 + i, data=b"", is_extended_id=False))
+        b.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
+        time.sleep(0.05)
+        assert [m.arbitration_id for m in a.recv_all(0.0)] == [0x181]
+        assert a.echoes == 3
+        a.send(can.Message(arbitration_id=0x203, data=b"", is_extended_id=False))
+        assert a.recv_all(0.1) == []  # only an echo came: the wait runs out, empty
+        assert a.echoes == 4
     finally:
         a.shutdown()
         b.shutdown()

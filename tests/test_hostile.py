@@ -60,6 +60,7 @@ def test_rogue_floods_junk_the_decoder_rejects_all_of(rogue_port: tuple[int, obj
     finally:
         bus.shutdown()
     assert decoder.accepted == 0
+    assert bus.undecodable > 0  # the datagrams that are no frame: dropped, not raised
     assert sum(decoder.rejected.values()) > 1000
     assert {"unknown_id", "wrong_dlc", "extended_id", "remote_frame", "out_of_range"} <= set(
         decoder.rejected)
@@ -77,6 +78,7 @@ def test_lockstep_run_under_flood_is_unaffected_and_counts_every_rejection(
     for process in ("plant", "controller"):
         rejected = run[f"{process}_stats"]["rejected_frames"]
         assert sum(rejected.values()) > 1000, (process, rejected)
+        assert run[f"{process}_stats"]["undecodable_datagrams"] > 0
         assert {"unknown_id", "wrong_dlc"} <= set(rejected)
         log = read_topic_table(tmp_path / "flood" / f"{process}.mcap", "/bus/rejections")
         assert log["reason"].size == sum(rejected.values())  # every rejection is logged
