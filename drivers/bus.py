@@ -227,7 +227,8 @@ class HostLocalMulticastBus(UdpMulticastBus):
     @own_channel.setter
     def own_channel(self, channel: str | None) -> None:
         self._own_channel = channel
-        # its msgpack form, length prefix included: no other field or channel contains it
+        # its msgpack form, length prefix included: longer than a CAN 2.0 payload, so only
+        # a channel field can hold it (FD frames are dropped anyway)
         self._own_marker = None if channel is None else self._packer.pack(channel)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

@@ -6,10 +6,12 @@ Real time: the truth runs on this process's own wall clock in fixed substeps of
 ``period / substeps``, integrated up to "now" whenever a frame arrives (and at least every
 10 ms for the drives' watchdogs); SYNC samples the state of the last whole substep, and
 commands are held from the substep in which they arrive. From :data:`PREPARE_S` (less at
-high rates) before the expected SYNC the plant is integrated through the end of the period,
-so that the SYNC's answer waits for no integration (a command that arrives in that window is
-held from the next period), and it polls for the SYNC instead of sleeping (a sleeping process
-wakes tens of microseconds late). Plant time starts at the first SYNC and runs on the
+high rates) before the expected SYNC the plant is integrated through the end of the period
+and the answer sampled and encoded, so that the SYNC's answer waits for no integration and
+no sampling, only for its send calls (a command that arrives in that window is held from the
+next period); then it polls for the SYNC instead of sleeping (a sleeping process wakes tens
+of microseconds late). When another SYNC than the expected one comes (the controller skipped
+a slot), the answer is sampled anew, and the pose fixes of the prepared one go with it. Plant time starts at the first SYNC and runs on the
 controller's schedule as the earliest SYNC arrivals show it (the first may come late).
 """
 
@@ -72,6 +74,9 @@ class PlantNode:
         #: runs from it
         self.sync_origin = 0.0
         self.substeps_done = 0
+        #: real time: the answer to the expected SYNC, made at the prepare point: (seq,
+        #: pose-fix frames, the cycle's frames)
+        self._prepared: tuple[int, list[can.Message], list[can.Message]] | None = None
         self.next_heartbeat = 0.0
         self.hb_counter = 0
         self.frames_by_reason: dict[str, int] = {}
@@ -95,15 +100,19 @@ class PlantNode:
 
     def _catch_up(self, now: float) -> None:
         """Integrate the whole substeps elapsed on the wall clock, and from prepare_s before
-        the expected SYNC through the end of its period (real time only)."""
+        the expected SYNC through the end of its period and make its answer (real time
+        only)."""
         if self.lockstep or not self.started:
             return
         due = int((now - self.sync_origin) / self.plant.substep_s)
-        if now >= self._next_sync() - self.prepare_s:
+        prepare = now >= self._next_sync() - self.prepare_s
+        if prepare:
             due = max(due, (self.last_seq + 1 - self.seq0) * self.plant_substeps())
         if due > self.substeps_done:
             self.plant.advance(due - self.substeps_done)
             self.substeps_done = due
+        if prepare and self._prepared is None:
+            self._prepared = (self.last_seq + 1, *self._answer(self.last_seq + 1))
 
     # -- frames ------------------------------------------------------------------------
 
@@ -157,24 +166,41 @@ class PlantNode:
         elif arrival is not None:
             self.sync_origin = min(self.sync_origin, arrival - (seq - self.seq0) * self.period_s)
         self.last_seq = seq
-        sample = self.plant.sample(seq)
-        seq16 = seq & 0xFFFF
-        send = self.bus.send
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and prepared[0] == seq:
+            fixes, frames = prepared[1], prepared[2]
+        else:
+            fixes, frames = self._answer(seq)
+            if prepared is not None:  # a skipped SYNC's fixes are still measurements
+                fixes = prepared[1] + fixes
         # Heartbeats and fixes go before the per-cycle frames: the controller completes a
         # cycle on the latter, so in lock-step everything of cycle k is consumed in cycle k.
         if self.lockstep and seq % max(1, int(round(HEARTBEAT_S / self.period_s))) == 0:
             self.send_heartbeats()
+        send = self.bus.send
+        for msg in fixes:
+            send(msg)
+        for msg in frames:
+            send(msg)
+        self._log_cycle(seq)
+
+    def _answer(self, seq: int) -> tuple[list[can.Message], list[can.Message]]:
+        """Sample the sensors now for SYNC ``seq``; return the pose-fix frames and the
+        cycle's frames (IMU, encoders)."""
+        sample = self.plant.sample(seq)
+        seq16 = seq & 0xFFFF
+        fixes = []
         for fix in sample.pose_fixes:
             fseq = fix.sample_seq & 0xFFFF
-            send(self._frame("POSE_FIX_XY", {"x": fix.x, "y": fix.y, "seq": fseq}))
-            send(self._frame("POSE_FIX_HEADING", {"heading": fix.theta, "seq": fseq,
-                                                  "quality": fix.quality}))
+            fixes.append(self._frame("POSE_FIX_XY", {"x": fix.x, "y": fix.y, "seq": fseq}))
+            fixes.append(self._frame("POSE_FIX_HEADING", {"heading": fix.theta, "seq": fseq,
+                                                          "quality": fix.quality}))
         rate, status = sample.gyro
-        send(self._frame("IMU", {"yaw_rate": rate, "seq": seq16, "status": status}))
         (c_l, v_l), (c_r, v_r) = sample.encoders
-        send(self._frame("ENCODER_L", {"position": c_l, "velocity": v_l, "seq": seq16}))
-        send(self._frame("ENCODER_R", {"position": c_r, "velocity": v_r, "seq": seq16}))
-        self._log_cycle(seq)
+        return fixes, [
+            self._frame("IMU", {"yaw_rate": rate, "seq": seq16, "status": status}),
+            self._frame("ENCODER_L", {"position": c_l, "velocity": v_l, "seq": seq16}),
+            self._frame("ENCODER_R", {"position": c_r, "velocity": v_r, "seq": seq16})]
 
     def plant_substeps(self) -> int:
         """Substeps per control period."""

@@ -9,6 +9,7 @@ from pathlib import Path
 import can
 import pytest
 
+from drivers import protocol
 from drivers.bus import NodeBus
 from drivers.errors import ConfigError
 from drivers.protocol import ErrorBits, NmtCommand, NodeState
@@ -271,3 +272,27 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
         node._catch_up(next_sync - node.prepare_s)
         assert node.substeps_done == 3 * substeps
         assert plant.t == pytest.approx(3 * PERIOD_S)
+        # ... and the answer to SYNC 3 is ready; the SYNC sends exactly it
+        prepared = node._prepared
+        assert prepared is not None and prepared[0] == 3
+        decoder = protocol.FrameDecoder()
+        with can.Bus(interface="virtual", channel="plant-test") as controller:
+            node._catch_up(next_sync)  # later calls keep it
+            assert node._prepared is prepared
+            node.on_sync(3, next_sync)
+            answer = [controller.recv(1.0) for _ in prepared[1] + prepared[2]]
+            assert [m.data for m in answer] == [m.data for m in prepared[1] + prepared[2]]
+            assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [3, 3, 3]
+            assert node._prepared is None
+            # SYNC 5 when 4 was expected (the controller skipped a slot): a new sample, and
+            # the prepared answer's pose fixes go too
+            node._catch_up(next_sync + PERIOD_S - node.prepare_s)
+            assert node._prepared is not None and node._prepared[0] == 4
+            fix = node._frame("POSE_FIX_XY", {"x": 1.0, "y": 2.0, "seq": 4})
+            node._prepared = (4, [fix], node._prepared[2])
+            node.on_sync(5, next_sync + 2 * PERIOD_S)
+            answer = []
+            while (msg := controller.recv(0.2)) is not None:
+                answer.append(msg)
+            assert answer[0].data == fix.data
+            assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [5, 5, 5]
