@@ -220,6 +220,7 @@ class ControllerNode:
             "state": row("/estimator/state", (
                 "seq", "t", "x", "y", "theta", "P", "v", "omega", "gyro_bias", "valid",
                 "predict_only")),
+            # messages; "internal_row", its row, is registered from the first diagnostics
             "internal": ch("/control/internal"),
             # one topic, a row layout for each sensor's dimension
             "innovation": row("/estimator/innovation", (

@@ -4,14 +4,15 @@ Lock-step: each SYNC k advances the truth by exactly one control period, with th
 received before it (those of cycle k-1), then samples the sensors and answers.
 Real time: the truth runs on this process's own wall clock in fixed substeps of
 ``period / substeps``, integrated up to "now" whenever a frame arrives (and at least every
-10 ms for the drives' watchdogs); SYNC samples the state of the last whole substep, and
-commands are held from the substep in which they arrive. From :data:`PREPARE_S` (less at
-high rates) before the expected SYNC the plant is integrated through the end of the period
-and the answer sampled and encoded, so that the SYNC's answer waits for no integration and
-no sampling, only for its send calls (a command that arrives in that window is held from the
-next period); then it polls for the SYNC instead of sleeping (a sleeping process wakes tens
-of microseconds late). When another SYNC than the expected one comes (the controller skipped
-a slot), the answer is sampled anew, and the pose fixes of the prepared one go with it. Plant time starts at the first SYNC and runs on the
+10 ms for the drives' watchdogs); commands are held from the substep in which they arrive.
+From :data:`PREPARE_S` (less at high rates) before the expected SYNC the plant is integrated
+through the end of the period and the answer is sampled and encoded, so that the SYNC waits
+only for the send calls (a command that arrives in that window is held from the next
+period); then it polls for the SYNC instead of sleeping (a sleeping process wakes tens of
+microseconds late). So a SYNC gets the state at the end of its period on the SYNC schedule,
+even when it comes late. When another SYNC than the expected one comes (the controller
+skipped a slot), the answer is sampled anew from the last whole substep, and the prepared
+answer's pose fixes go with it. Plant time starts at the first SYNC and runs on the
 controller's schedule as the earliest SYNC arrivals show it (the first may come late).
 """
 
