@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -11,8 +12,15 @@ import msgpack
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
-from drivers.bus import (DEFAULT_GROUP, HostLocalMulticastBus, add_bus_arguments,
-                         kernel_has_socketcan, open_bus, resolve_bus)
+from drivers.bus import (
+    DEFAULT_GROUP,
+    HostLocalMulticastBus,
+    NodeBus,
+    add_bus_arguments,
+    kernel_has_socketcan,
+    open_bus,
+    resolve_bus,
+)
 from drivers.errors import BusUnavailableError, ConfigError
 
 
@@ -77,19 +85,26 @@ def test_ipv6_group_is_refused_with_a_clear_error(bus_port: int) -> None:
         HostLocalMulticastBus("ff15::1", bus_port)
 
 
-def test_nodes_hear_each_other_but_not_their_own_frames(bus_port: int) -> None:
+@pytest.fixture
+def nodes(bus_port: int) -> Iterator[tuple[NodeBus, NodeBus]]:
+    """Nodes "a" and "b" on this test's host-local bus."""
     ns = parse("--bus-kwargs", f"port={bus_port}")
     a, _ = open_bus(ns, role="a")
     b, _ = open_bus(ns, role="b")
     try:
-        a.send(can.Message(arbitration_id=0x080, data=b"\x07\x00", is_extended_id=False))
-        got = b.recv_all(1.0)
-        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x080, b"\x07\x00")]
-        assert a.recv_all(0.05) == []
-        assert a.echoes == 1 and a.received == 0
+        yield a, b
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_nodes_hear_each_other_but_not_their_own_frames(nodes: tuple[NodeBus, NodeBus]) -> None:
+    a, b = nodes
+    a.send(can.Message(arbitration_id=0x080, data=b"\x07\x00", is_extended_id=False))
+    got = b.recv_all(1.0)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x080, b"\x07\x00")]
+    assert a.recv_all(0.05) == []
+    assert a.echoes == 1 and a.received == 0
 
 
 def test_frames_are_python_cans_own_datagrams_both_ways(bus_port: int) -> None:
@@ -131,38 +146,26 @@ def test_datagrams_that_are_not_frames_are_counted_and_skipped(bus_port: int) ->
         rogue.shutdown()
 
 
-def test_own_echoes_neither_end_a_drain_nor_a_wait_early(bus_port: int) -> None:
-    ns = parse("--bus-kwargs", f"port={bus_port}")
-    a, _ = open_bus(ns, role="a")
-    b, _ = open_bus(ns, role="b")
-    try:
-        for i in range(3):  # a's own frames first in its socket, then b's
-            a.send(can.Message(arbitration_id=0x200 + i, data=b"", is_extended_id=False))
-        b.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
-        time.sleep(0.05)
-        assert [m.arbitration_id for m in a.recv_all(0.0)] == [0x181]
-        assert a.echoes == 3
-        a.send(can.Message(arbitration_id=0x203, data=b"", is_extended_id=False))
-        assert a.recv_all(0.1) == []  # only an echo came: the wait runs out, empty
-        assert a.echoes == 4
-    finally:
-        a.shutdown()
-        b.shutdown()
+def test_own_echoes_neither_end_a_drain_nor_a_wait_early(nodes: tuple[NodeBus, NodeBus]) -> None:
+    a, b = nodes
+    for i in range(3):  # a's own frames first in its socket, then b's
+        a.send(can.Message(arbitration_id=0x200 + i, data=b"", is_extended_id=False))
+    b.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
+    time.sleep(0.05)
+    assert [m.arbitration_id for m in a.recv_all(0.0)] == [0x181]
+    assert a.echoes == 3
+    a.send(can.Message(arbitration_id=0x203, data=b"", is_extended_id=False))
+    assert a.recv_all(0.1) == []  # only an echo came: the wait runs out, empty
+    assert a.echoes == 4
 
 
-def test_recv_all_drains_every_queued_frame(bus_port: int) -> None:
-    ns = parse("--bus-kwargs", f"port={bus_port}")
-    a, _ = open_bus(ns, role="a")
-    b, _ = open_bus(ns, role="b")
-    try:
-        for i in range(50):
-            a.send(can.Message(arbitration_id=0x181, data=bytes([i] * 8), is_extended_id=False))
-        time.sleep(0.05)
-        got = b.recv_all(0.5)
-        assert [m.data[0] for m in got] == list(range(50))
-    finally:
-        a.shutdown()
-        b.shutdown()
+def test_recv_all_drains_every_queued_frame(nodes: tuple[NodeBus, NodeBus]) -> None:
+    a, b = nodes
+    for i in range(50):
+        a.send(can.Message(arbitration_id=0x181, data=bytes([i] * 8), is_extended_id=False))
+    time.sleep(0.05)
+    got = b.recv_all(0.5)
+    assert [m.data[0] for m in got] == list(range(50))
 
 
 def test_distinct_ports_are_separate_buses(bus_port: int) -> None:
