@@ -2,7 +2,8 @@
 
 Run alone (``python -m benchmarks.bare_loop --rate 1000 --duration 10``) it prints the
 lateness percentiles [µs] of waking on absolute deadlines with :class:`DeadlineClock` and
-doing nothing else, as JSON: the best the rig's loop can do on this machine.
+doing nothing else, as JSON: the best the rig's loop can do on this machine. With them goes
+the share of the host's CPU time a hypervisor stole meanwhile.
 """
 
 from __future__ import annotations
@@ -14,13 +15,16 @@ import time
 import numpy as np
 
 from controller.timing import DeadlineClock
+from drivers.realtime import HostCpuWindow
 
 
-def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float]:
-    """Return lateness p50/p99/p99.9/max [µs] and the miss share of a bare deadline loop."""
+def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float | None]:
+    """Return lateness p50/p99/p99.9/max [µs], the miss share of a bare deadline loop and
+    the host's stolen CPU share over it."""
     clock = DeadlineClock(1.0 / rate_hz)
     n = int(duration_s * rate_hz)
     lateness = np.empty(n)
+    host = HostCpuWindow()
     clock.start(time.perf_counter() + 0.01)
     k = 0
     i = 0
@@ -37,7 +41,8 @@ def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float]:
             "lateness_p99_us": float(np.percentile(lateness, 99)),
             "lateness_p999_us": float(np.percentile(lateness, 99.9)),
             "lateness_max_us": float(lateness.max()),
-            "miss_share": misses / max(1, k)}
+            "miss_share": misses / max(1, k),
+            "host_cpu_steal_share": host.shares()["steal_share"]}
 
 
 def main() -> None:

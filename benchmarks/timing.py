@@ -6,8 +6,9 @@ duration), then a real-time ``wmr-hil run`` over host-local udp_multicast; and r
 wake-up lateness p50/p99/p99.9/max, deadline-miss share, SYNC-to-torque latency p50/p99,
 CPU use and peak resident memory of each process, launch-to-first-SYNC, the estimated
 bus load at 500 kbit/s and 1 Mbit/s, the time the controller's loop spends on logging per
-cycle (queueing and serialising; ``log_cost_us`` in run.json) and the CPU share of the two
-log sinks. The markdown table goes to stdout and to ``docs/benchmarks/timing.md``.
+cycle (queueing and serialising; ``log_cost_us`` in run.json), the CPU share of the two
+log sinks, and the share of the host's CPU time a hypervisor stole during the floor and
+during the run (``/proc/stat``'s steal: the noise the VM adds). The markdown table goes to stdout and to ``docs/benchmarks/timing.md``.
 
     python -m benchmarks.timing --duration 60
 """
@@ -21,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from benchmarks.common import free_port, publish
 from logs.summary import summarize_run
@@ -40,7 +42,7 @@ watchdog_s = 1.0
 """
 
 
-def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, object]:
+def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]:
     """Measure the floor and one real-time run at ``rate`` Hz; return the figures."""
     floor = json.loads(subprocess.run(
         [sys.executable, "-m", "benchmarks.bare_loop", "--rate", str(rate), "--duration",
@@ -74,27 +76,31 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, obje
     }
 
 
-def format_table(rows: list[dict[str, object]]) -> str:
+def _percent(share: float | None) -> str:
+    return "n/a" if share is None else f"{100 * share:.1f} %"
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
     """Return the markdown table of the benchmark rows."""
     head = ("| rate | floor lateness p50 / p99 / p99.9 / max [µs] | rig lateness p50 / p99 / "
             "p99.9 / max [µs] | p99 ÷ floor | misses rig / floor | SYNC→torque p50 / p99 "
             "[µs] | CPU controller / plant | RSS controller / plant [MiB] | launch→1st SYNC "
             "[s] | bus load 500k / 1M | loop's logging p50 / p99 / p99.9 [µs], wall (CPU) | "
-            "log sinks' CPU controller / plant |")
+            "log sinks' CPU controller / plant | host CPU stolen floor / rig |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for r in rows:
         if "failed" in r:
             f = r["floor"]
             lines.append(
-                f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / "  # type: ignore[index]
-                f"{f['lateness_p99_us']:.0f} / {f['lateness_p999_us']:.0f} / "  # type: ignore[index]
-                f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |")  # type: ignore[index]
+                f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / "
+                f"{f['lateness_p99_us']:.0f} / {f['lateness_p999_us']:.0f} / "
+                f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |")
             continue
-        f, t = r["floor"], r["timing"]  # type: ignore[index]
-        c, p = r["controller"], r["plant"]  # type: ignore[index]
-        dur = float(r["duration"])  # type: ignore[arg-type]
-        lc, lu = r["log_cost"], r["log_cpu"]  # type: ignore[index]
-        sc, sp = r["sinks"]  # type: ignore[misc]
+        f, t = r["floor"], r["timing"]
+        c, p = r["controller"], r["plant"]
+        dur = float(r["duration"])
+        lc, lu = r["log_cost"], r["log_cpu"]
+        sc, sp = r["sinks"]
         # a floor p99 under 1 µs counts as 1 µs (the ratio would say nothing)
         ratio = t["lateness_p99_us"] / max(f["lateness_p99_us"], 1.0)
         lines.append(
@@ -112,7 +118,9 @@ def format_table(rows: list[dict[str, object]]) -> str:
             f"{lc['p50_us']:.0f} ({lu['p50_us']:.0f}) / {lc['p99_us']:.0f} ({lu['p99_us']:.0f})"
             f" / {lc['p999_us']:.0f} ({lu['p999_us']:.0f}) | "
             f"{100 * sc.get('cpu_s', float('nan')) / dur:.0f} % / "
-            f"{100 * sp.get('cpu_s', float('nan')) / dur:.0f} % |")
+            f"{100 * sp.get('cpu_s', float('nan')) / dur:.0f} % | "
+            f"{_percent(f.get('host_cpu_steal_share'))} / "
+            f"{_percent(t.get('host_cpu_steal_share'))} |")
     return "\n".join(lines)
 
 

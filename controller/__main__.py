@@ -29,7 +29,7 @@ from drivers.cli import (
 )
 from drivers.errors import WmrError
 from drivers.faults import load_faults, wrap_bus
-from drivers.realtime import apply_realtime
+from drivers.realtime import HostCpuWindow, apply_realtime
 from drivers.robot import dataclass_from_mapping
 from logs.writer import LogWriter
 
@@ -137,8 +137,10 @@ def run(args: argparse.Namespace) -> int:
             if options.log_frames:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)
+            host: HostCpuWindow | None = None
             try:
                 node.handshake()
+                host = HostCpuWindow()
                 node.run()
             except KeyboardInterrupt:
                 node.safe_stop("interrupted")
@@ -158,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
                     "frames_sent": bus.sent, "frames_received": bus.received,
                     "echoes_dropped": bus.echoes, "ended_wall": time.time(),
                     "faults_injected": dict(getattr(bus, "injected", {})),
-                    "process": process_usage()}})
+                    "process": process_usage(),
+                    "host_cpu": None if host is None else host.shares()}})
                 bus.shutdown()
                 if args.progress == "auto" and sys.stderr.isatty():
                     print(file=sys.stderr)

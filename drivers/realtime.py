@@ -1,13 +1,16 @@
 """``--rt``: real-time scheduling, CPU affinity and garbage-collector control of a process.
 
 Both processes call :func:`apply_realtime`; on a 2-core machine the plant takes CPU 0 and
-the controller the last CPU, so that they never compete for one core.
+the controller the last CPU, so that they never compete for one core. :class:`HostCpuWindow`
+measures how busy the host's CPUs were over a run and how much time a hypervisor stole.
 """
 
 from __future__ import annotations
 
 import gc
 import os
+
+import psutil
 
 from drivers.errors import ConfigError
 
@@ -84,3 +87,32 @@ class DurationHistogram:
         return {"count": self.count, "p50_us": self.percentile_us(50.0),
                 "p99_us": self.percentile_us(99.0), "p999_us": self.percentile_us(99.9),
                 "max_us": self.max_s * 1e6}
+
+
+class HostCpuWindow:
+    """The host's CPU time, all CPUs together, from construction to :meth:`shares`.
+
+    ``steal`` is the time a hypervisor ran something else while this guest's virtual CPUs
+    had work (Linux's ``/proc/stat``): where it is not zero, wake-up lateness and deadline
+    misses are partly the host's, not the loop's.
+    """
+
+    def __init__(self) -> None:
+        self._start = psutil.cpu_times()
+
+    def shares(self) -> dict[str, float | None]:
+        """Return the busy and the stolen share of all CPUs' time in the window (0..1).
+
+        ``steal_share`` is None where the platform does not report stolen time; both are
+        None for a window shorter than the kernel's tick.
+        """
+        end = psutil.cpu_times()
+        delta = {name: getattr(end, name) - getattr(self._start, name) for name in end._fields}
+        # Linux counts guest time in user time as well
+        total = sum(delta.values()) - delta.get("guest", 0.0) - delta.get("guest_nice", 0.0)
+        if total <= 0.0:
+            return {"busy_share": None, "steal_share": None}
+        idle = delta["idle"] + delta.get("iowait", 0.0)
+        steal = delta.get("steal")
+        return {"busy_share": 1.0 - idle / total,
+                "steal_share": None if steal is None else steal / total}

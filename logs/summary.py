@@ -5,7 +5,8 @@ Tracking error is that of the axle midpoint: the truth's midpoint of the wheel c
 (x_mr, y_mr) (``/control/reference``, controller.mcap), joined on ``seq`` (on log time,
 interpolating the truth, for asynchronous drives such as ODrives); heading error is
 θ − θr wrapped to [−π, π). Figures after ``window_start_s`` are the steady state. Timing comes
-from ``/control/cycle``; the estimator is the EKF posterior (``/estimator/state``) against the
+from ``/control/cycle``, the host's busy and stolen CPU time over the loop from ``run.json``
+(``controller_stats.host_cpu``); the estimator is the EKF posterior (``/estimator/state``) against the
 truth, and its gate from ``/estimator/innovation``. Faults are the WARNING-or-worse events of
 both ``/events`` channels and the rejected frames of both ``/bus/rejections`` channels.
 
@@ -405,6 +406,7 @@ def summarize_run(folder: str | Path | RunLogs,
     rate = float(run.run_json.get("controller", {}).get("rate_hz", 0.0)) or (
         1e6 / float(np.median(cycle["period_us"])) if cycle["period_us"].size else 1000.0)
     frames, lengths = run.frame_rates(rate)
+    host = run.run_json.get("controller_stats", {}).get("host_cpu") or {}
     timing = {
         "lockstep": run.lockstep,
         "cycles": int(cycle["seq"].size),
@@ -419,6 +421,8 @@ def summarize_run(folder: str | Path | RunLogs,
         "compute_p99_us": _percentile(cycle["compute_us"], 99),
         "bus_load_500k": estimate_bus_load(frames, 500e3, lengths),
         "bus_load_1mbit": estimate_bus_load(frames, 1e6, lengths),
+        "host_cpu_busy_share": host.get("busy_share"),
+        "host_cpu_steal_share": host.get("steal_share"),
     }
     est = estimator_errors(run)
     rms_est_heading = _rms(est["etheta"])
@@ -472,6 +476,8 @@ KEY_FIGURES: tuple[tuple[str, str, str, float, str], ...] = (
     ("deadline misses", "timing", "deadline_misses", 1.0, "d"),
     ("skipped slots", "timing", "skipped_slots", 1.0, "d"),
     ("bus load at 1 Mbit/s [%]", "timing", "bus_load_1mbit", 100.0, ".0f"),
+    ("host CPU busy [%]", "timing", "host_cpu_busy_share", 100.0, ".0f"),
+    ("host CPU stolen by the hypervisor [%]", "timing", "host_cpu_steal_share", 100.0, ".1f"),
     ("estimator RMS position [mm]", "estimator", "rms_position_m", 1e3, ".2f"),
     ("estimator RMS heading [deg]", "estimator", "rms_heading_deg", 1.0, ".3f"),
     ("NEES mean (3 dof)", "estimator", "nees_mean", 1.0, ".2f"),
@@ -514,7 +520,9 @@ def format_summary_table(summary: Mapping[str, Any]) -> str:
               f"lateness p50 {_fmt(ti['lateness_p50_us'], 1, '.0f')} / p99 "
               f"{_fmt(ti['lateness_p99_us'], 1, '.0f')} / max "
               f"{_fmt(ti['lateness_max_us'], 1, '.0f')} us; SYNC-to-torque p99 "
-              f"{_fmt(ti['latency_p99_us'], 1, '.0f')} us")
+              f"{_fmt(ti['latency_p99_us'], 1, '.0f')} us; host CPU busy "
+              f"{_fmt(ti['host_cpu_busy_share'], 100, '.0f')} %, stolen "
+              f"{_fmt(ti['host_cpu_steal_share'], 100, '.1f')} %")
     rows = [
         ("tracking", tracking),
         ("timing", timing),

@@ -106,6 +106,10 @@ def test_summary_json_agrees_with_figures_recomputed_from_raw_messages(
         np.percentile([message["latency_us"] for message in cycles], 99))
     assert timing["deadline_misses"] == sum(message["deadline_miss"] for message in cycles)
     assert 0.0 < timing["bus_load_1mbit"] < 1.0
+    host = json.loads((run_folder / "run.json").read_text())["controller_stats"]["host_cpu"]
+    assert timing["host_cpu_busy_share"] == host["busy_share"]
+    assert timing["host_cpu_steal_share"] == host["steal_share"]
+    assert 0.0 < host["busy_share"] <= 1.0  # the loop itself ran on the host
 
     est = _by_seq(run_folder / "controller.mcap", "/estimator/state")
     squared, nees = [], []
