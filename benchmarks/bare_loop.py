@@ -3,7 +3,8 @@
 Run alone (``python -m benchmarks.bare_loop --rate 1000 --duration 10``) it prints the
 lateness percentiles [µs] of waking on absolute deadlines with :class:`DeadlineClock` and
 doing nothing else, as JSON: the best the rig's loop can do on this machine. With them goes
-the share of the host's CPU time a hypervisor stole meanwhile.
+the share of the host's CPU time a hypervisor stole meanwhile. ``--rt`` asks for what the
+controller's ``--rt`` asks for (SCHED_FIFO, the last CPU, automatic GC off).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import time
 import numpy as np
 
 from controller.timing import DeadlineClock
-from drivers.realtime import HostCpuWindow
+from drivers.realtime import HostCpuWindow, apply_realtime
 
 
 def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float | None]:
@@ -50,7 +51,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--rt", action="store_true", help="the controller's --rt policy")
     args = parser.parse_args()
+    apply_realtime(args.rt)
     print(json.dumps(measure_floor(args.rate, args.duration)))
 
 

@@ -8,9 +8,12 @@ CPU use and peak resident memory of each process, launch-to-first-SYNC, the esti
 bus load at 500 kbit/s and 1 Mbit/s, the time the controller's loop spends on logging per
 cycle (queueing and serialising; ``log_cost_us`` in run.json), the CPU share of the two
 log sinks, and the share of the host's CPU time a hypervisor stole during the floor and
-during the run (``/proc/stat``'s steal: the noise the VM adds). The markdown table goes to stdout and to ``docs/benchmarks/timing.md``.
+during the run (``/proc/stat``'s steal: the noise the VM adds). The markdown table goes to
+stdout and to ``docs/benchmarks/timing.md``. Other arguments go to ``wmr-hil run``; with
+``--rt`` the floor takes the same real-time policy.
 
     python -m benchmarks.timing --duration 60
+    python -m benchmarks.timing --duration 20 --rates 1000 --rt
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -46,14 +50,15 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]
     """Measure the floor and one real-time run at ``rate`` Hz; return the figures."""
     floor = json.loads(subprocess.run(
         [sys.executable, "-m", "benchmarks.bare_loop", "--rate", str(rate), "--duration",
-         str(duration)], capture_output=True, text=True, check=True).stdout)
+         str(duration), *(["--rt"] if "--rt" in extra else [])],
+        capture_output=True, text=True, check=True).stdout)
     out = Path(tempfile.mkdtemp(prefix=f"wmr-bench-{int(rate)}-"))
     config = out.with_suffix(".toml")
     config.write_text(TOLERANT_CONFIG)
     cmd = [sys.executable, "-m", "wmr_hil", "run", "--rate", str(rate), "--duration",
            str(duration), "--config", str(config), "--bus-kwargs", f"port={free_port()}",
            "--out", str(out), *extra]
-    result = subprocess.run(cmd, capture_output=True, text=True)
+    result = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if result.returncode != 0:  # a row of its own: the other rates are still measured
         errors = [line for line in result.stderr.splitlines() if "error" in line]
         return {"rate": rate, "floor": floor, "duration": duration, "folder": str(out),
@@ -136,8 +141,9 @@ def main() -> None:
     text = (f"Real-time timing, {args.duration:.0f} s per rate, host-local udp_multicast, "
             "watchdogs widened to 1 s so that host stalls are measured, not fatal, "
             f"{platform.machine()} {platform.python_implementation()} "
-            f"{platform.python_version()}, `python -m benchmarks.timing --duration "
-            f"{args.duration:.0f}`.\n\n{table}\n")
+            f"{platform.python_version()}, "
+            f"`{shlex.join(['python', '-m', 'benchmarks.timing', *sys.argv[1:]])}`.\n\n"
+            f"{table}\n")
     publish(text, DOCS, args.write)
 
 

@@ -51,7 +51,7 @@ def run_case(trajectory: str, scenario: str, controller: str, duration: float,
     cmd = [sys.executable, "-m", "wmr_hil", "run", "--lockstep", "--duration", str(duration),
            "--trajectory", trajectory, "--scenario", scenario, "--controller", controller,
            "--seed", str(seed), "--bus-kwargs", f"port={free_port()}", "--out", str(out)]
-    result = subprocess.run(cmd, capture_output=True, text=True)
+    result = subprocess.run(cmd, capture_output=True, text=True, check=False)
     row: dict[str, Any] = {"trajectory": trajectory, "scenario": scenario,
                            "controller": controller, "status": result.returncode}
     if result.returncode != 0:
