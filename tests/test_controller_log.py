@@ -1,0 +1,57 @@
+"""The controller's per-cycle log (ControllerNode._log_cycle) on a real log writer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+from controller.estimator import Estimate, PoseEKF
+from controller.laws import CONTROLLER_NAMES, Command, make_controller
+from controller.node import ControllerNode
+from controller.trajectories import make_trajectory
+from drivers.robot import load_robot
+from logs.reader import read_messages
+from logs.writer import LogWriter
+
+PERIOD_S = 1e-3
+
+
+def _log_cycles(path: Path, diagnostics: list[dict[str, float]]) -> None:
+    """Log one lock-step cycle per entry of ``diagnostics``, the law's values of that cycle."""
+    description = load_robot()
+    trajectory = make_trajectory("figure-eight", description.robot, duration_s=1.0)
+    law = make_controller(CONTROLLER_NAMES[0], description.robot, description.drives,
+                          PERIOD_S)
+    estimator = PoseEKF(description.robot, description.encoder, description.gyro,
+                        description.pose_sensor, PERIOD_S)
+    bus = SimpleNamespace(send=lambda msg: None)
+    est = Estimate(seq=0, x=0.1, y=0.2, theta=0.3, P=(1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-3),
+                   v=0.5, omega=0.1, gyro_bias=0.0, valid=True, predict_only=False,
+                   innovations=())
+    with LogWriter(path) as log:
+        node = ControllerNode(bus, log, description, trajectory, law,  # type: ignore[arg-type]
+                              estimator, period_s=PERIOD_S, cycles=len(diagnostics),
+                              lockstep=True)
+        for k, values in enumerate(diagnostics):
+            t = k * PERIOD_S
+            cmd = Command(tau1=0.1 * k, tau2=-0.1 * k, saturated=False, phi1_c=0.0,
+                          theta_c=0.0, diagnostics=values)
+            node._log_cycle(k, t, trajectory.sample(t), est, cmd, (cmd.tau1, cmd.tau2),
+                            0.0, 0.0, 0.0, 0.0, 0.0, 0)
+
+
+def test_diagnostics_whose_names_change_are_logged_as_messages_in_order(
+        tmp_path: Path) -> None:
+    # the first cycle's names make /control/internal's row; cycles with other names go as
+    # whole messages on the same topic, and the row comes back when the names do
+    diagnostics = [{"s1": 1.0, "s2": 2.0}, {"s1": 3.0}, {"s2": 4.0, "s1": 5.0},
+                   {"s1": 6.0, "s2": 7.0}]
+    path = tmp_path / "controller.mcap"
+    _log_cycles(path, diagnostics)
+    internal = [(ns, m) for _, ns, m in read_messages(path, ["/control/internal"])]
+    assert [m for _, m in internal] == [
+        {"seq": k, "t": k * PERIOD_S, "diagnostics": values}
+        for k, values in enumerate(diagnostics)]
+    assert [ns for ns, _ in internal] == [k * int(PERIOD_S * 1e9) for k in range(4)]
+    cycles = [m["seq"] for _, _, m in read_messages(path, ["/control/cycle"])]
+    assert cycles == [0, 1, 2, 3]
