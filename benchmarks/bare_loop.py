@@ -4,7 +4,8 @@ Run alone (``python -m benchmarks.bare_loop --rate 1000 --duration 10``) it prin
 lateness percentiles [µs] of waking on absolute deadlines with :class:`DeadlineClock` and
 doing nothing else, as JSON: the best the rig's loop can do on this machine. With them goes
 the share of the host's CPU time a hypervisor stole meanwhile. ``--rt`` asks for what the
-controller's ``--rt`` asks for (SCHED_FIFO, the last CPU, automatic GC off).
+controller's ``--rt`` asks for (SCHED_FIFO, the last CPU, automatic GC off), ``--idle-poll``
+for what its ``--idle-poll`` does.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 import numpy as np
 
 from controller.timing import DeadlineClock
-from drivers.realtime import HostCpuWindow, apply_realtime
+from drivers.realtime import HostCpuWindow, IdlePoller, apply_realtime
 
 
 def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float | None]:
@@ -52,8 +53,14 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--rt", action="store_true", help="the controller's --rt policy")
+    parser.add_argument("--idle-poll", action="store_true",
+                        help="with --rt: keep the CPU from idling, as the rig's --idle-poll")
     args = parser.parse_args()
+    if args.idle_poll and not args.rt:
+        parser.error("--idle-poll needs --rt")
     apply_realtime(args.rt)
+    if args.idle_poll:
+        IdlePoller().start()
     print(json.dumps(measure_floor(args.rate, args.duration)))
 
 

@@ -9,8 +9,9 @@ bus load at 500 kbit/s and 1 Mbit/s, the time the controller's loop spends on lo
 cycle (queueing and serialising; ``log_cost_us`` in run.json), the CPU share of the two
 log sinks, and the share of the host's CPU time a hypervisor stole during the floor and
 during the run (``/proc/stat``'s steal: the noise the VM adds). The markdown table goes to
-stdout and to ``docs/benchmarks/timing.md``. Other arguments go to ``wmr-hil run``; with
-``--rt`` the floor takes the same real-time policy.
+stdout and to ``docs/benchmarks/timing.md`` (``timing-rt.md``, ``timing-rt-idle-poll.md``).
+Other arguments go to ``wmr-hil run``; with ``--rt`` (and ``--idle-poll``) the floor takes
+the same real-time policy.
 
     python -m benchmarks.timing --duration 60
     python -m benchmarks.timing --duration 20 --rates 1000 --rt
@@ -31,7 +32,9 @@ from typing import Any
 from benchmarks.common import free_port, publish
 from logs.summary import summarize_run
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "timing.md"
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
+#: the real-time policy flags that go to the floor as well; each names its own table
+POLICY_FLAGS = ("--rt", "--idle-poll")
 
 
 
@@ -50,7 +53,7 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]
     """Measure the floor and one real-time run at ``rate`` Hz; return the figures."""
     floor = json.loads(subprocess.run(
         [sys.executable, "-m", "benchmarks.bare_loop", "--rate", str(rate), "--duration",
-         str(duration), *(["--rt"] if "--rt" in extra else [])],
+         str(duration), *(flag for flag in POLICY_FLAGS if flag in extra)],
         capture_output=True, text=True, check=True).stdout)
     out = Path(tempfile.mkdtemp(prefix=f"wmr-bench-{int(rate)}-"))
     config = out.with_suffix(".toml")
@@ -134,7 +137,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds per run (60)")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0, 2000.0])
-    parser.add_argument("--write", action="store_true", help=f"also write {DOCS}")
+    parser.add_argument("--write", action="store_true",
+                        help=f"also write {DOCS}/timing[-rt[-idle-poll]].md")
     args, extra = parser.parse_known_args()
     rows = [bench_rate(rate, args.duration, extra) for rate in args.rates]
     table = format_table(rows)
@@ -144,7 +148,8 @@ def main() -> None:
             f"{platform.python_version()}, "
             f"`{shlex.join(['python', '-m', 'benchmarks.timing', *sys.argv[1:]])}`.\n\n"
             f"{table}\n")
-    publish(text, DOCS, args.write)
+    name = "-".join(["timing", *(flag[2:] for flag in POLICY_FLAGS if flag in extra)])
+    publish(text, DOCS / f"{name}.md", args.write)
 
 
 if __name__ == "__main__":

@@ -50,6 +50,7 @@ class RunOptions:
     out: str | None = None
     log_frames: bool = False
     rt: bool = False
+    idle_poll: bool = False
     faults: str | None = None
     #: motor-driver back-end (:data:`drivers.motor.BACKENDS`)
     drives: str = "native"
@@ -90,6 +91,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                        help="record every CAN frame sent and received in the MCAP log")
     group.add_argument("--rt", action="store_true", default=None,
                        help="ask for SCHED_FIFO, CPU affinity and GC control")
+    group.add_argument("--idle-poll", action="store_true", default=None,
+                       help="with --rt: keep the process's CPU from idling during the run "
+                            "(a busy loop at SCHED_IDLE, like the kernel's idle=poll; for "
+                            "VMs whose CPUs wake slowly from a halt)")
     group.add_argument("--faults", metavar="SPEC",
                        help="fault injection, e.g. 'drop=0.05,duplicate=0.01' (see "
                             "docs/faults.md; also the [faults] table of --config)")
@@ -146,6 +151,9 @@ def _check_options(options: RunOptions) -> None:
     if not isinstance(options.seed, int) or options.seed < 0:
         raise ConfigError(f"expected --seed to be a non-negative integer, but got "
                           f"{options.seed!r}")
+    if options.idle_poll and not options.rt:
+        raise ConfigError("--idle-poll needs --rt: it keeps the one CPU that --rt pins the "
+                          "process to from idling")
     if options.drives not in DRIVE_NAMES:
         raise ConfigError(f"expected --drives to be one of {', '.join(DRIVE_NAMES)}, but got "
                           f"{options.drives!r}")

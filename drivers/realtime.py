@@ -1,14 +1,18 @@
 """``--rt``: real-time scheduling, CPU affinity and garbage-collector control of a process.
 
 Both processes call :func:`apply_realtime`; on a 2-core machine the plant takes CPU 0 and
-the controller the last CPU, so that they never compete for one core. :class:`HostCpuWindow`
-measures how busy the host's CPUs were over a run and how much time a hypervisor stole.
+the controller the last CPU, so that they never compete for one core. ``--idle-poll``
+(:class:`IdlePoller`) keeps that core from idling. :class:`HostCpuWindow` measures how busy
+the host's CPUs were over a run and how much time a hypervisor stole.
 """
 
 from __future__ import annotations
 
+import atexit
 import gc
 import os
+import signal
+from typing import NoReturn
 
 import psutil
 
@@ -46,6 +50,68 @@ def apply_realtime(requested: bool, cpu: int | None = None, priority: int = 50) 
     gc.disable()
     granted.append("automatic GC off (young generation collected in idle time)")
     return "rt: " + "; ".join(granted)
+
+
+class IdlePoller:
+    """Keeps this process's CPU from idling: a forked busy loop at ``SCHED_IDLE`` pinned to it.
+
+    The kernel's ``idle=poll`` in user space, for virtual machines without guest
+    halt-polling: a virtual CPU that halts pays for its next wake-up with an exit to the
+    hypervisor and cold caches, and the loop's first ~100 µs after a sleep run 3-5x slower.
+    Any other task of the CPU preempts the poller at once; it burns the rest of the CPU's
+    time. Made before the log writer (whose sink it must not inherit), started with
+    :meth:`start`; it ends with :meth:`stop`, at the process's exit, or, if the process is
+    killed, as soon as it sees that its parent is gone.
+
+    :raises ConfigError: unless the process is pinned to one CPU (``--rt``)
+    """
+
+    def __init__(self) -> None:
+        cpus = os.sched_getaffinity(0)
+        if len(cpus) != 1:
+            raise ConfigError(f"idle poll: the process runs on {len(cpus)} CPUs, not one")
+        #: the CPU kept busy
+        self.cpu = next(iter(cpus))
+        self._parent = os.getpid()
+        go, self._go = os.pipe()
+        #: the poller's process id
+        self.pid = os.fork()
+        if self.pid == 0:
+            os.close(self._go)
+            _poll(self._parent, self.cpu, go)
+        os.close(go)
+        self.started = False
+        atexit.register(self.stop)
+
+    def start(self) -> None:
+        """Let the poller spin (at the start of the loop: it would slow the start-up)."""
+        if not self.started:
+            os.write(self._go, b"1")
+            self.started = True
+
+    def stop(self) -> None:
+        """End the poller; safe to call twice, and a no-op in a forked child (a log sink)."""
+        if self._go >= 0 and os.getpid() == self._parent:
+            os.close(self._go)
+            self._go = -1
+            os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+
+    def describe(self) -> str:
+        """Say what the poller does, for the ``rt`` text."""
+        return f"CPU {self.cpu} kept from idling (idle poll, pid {self.pid})"
+
+
+def _poll(parent: int, cpu: int, go: int) -> NoReturn:
+    """The poller's process: wait for the go (or the parent's end), then spin at SCHED_IDLE."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        os.sched_setaffinity(0, {cpu})
+        os.read(go, 1)  # the go, or end of file when the parent is gone
+        while os.getppid() == parent:
+            pass
+    finally:
+        os._exit(0)
 
 
 class DurationHistogram:

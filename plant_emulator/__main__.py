@@ -21,7 +21,7 @@ from drivers.cli import (
     update_run_json,
 )
 from drivers.faults import load_faults, wrap_bus
-from drivers.realtime import apply_realtime
+from drivers.realtime import IdlePoller, apply_realtime
 from drivers.robot import load_robot
 from logs.writer import LogWriter
 from plant_emulator.node import ACCEPTED_FRAMES, PlantNode, plant_log_path
@@ -76,10 +76,15 @@ def run(args: argparse.Namespace) -> int:
         state = initial_state(start, DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
     faults = load_faults(options.faults, options.tables.get("faults"))
     rt_text = apply_realtime(options.rt, cpu=0)
+    poller = IdlePoller() if options.idle_poll else None
+    if poller is not None:
+        rt_text += "; " + poller.describe()
     folder = prepare_run_folder(options.out)
     plant = Plant(scenario, state, options.period_s, options.seed, faults=faults.devices)
     if options.drives == "odrive":
         signal.signal(signal.SIGTERM, _terminate)
+        if poller is not None:  # no SYNC to wait for: the drives stream from the start
+            poller.start()
         return serve_odrive(args, options, plant, initial_state=state, faults=faults,
                             rt_text=rt_text, folder=folder, announce=_announce)
     accept = [protocol.FRAME_BY_NAME[name].frame_id for name in ACCEPTED_FRAMES]
@@ -104,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with log:
             node = PlantNode(plant, bus, log, period_s=options.period_s,
-                             lockstep=options.lockstep)
+                             lockstep=options.lockstep,
+                             on_start=None if poller is None else poller.start)
             if options.log_frames:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)

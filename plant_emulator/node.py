@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import gc
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -52,11 +53,13 @@ class PlantNode:
 
     :param period_s: control period [s]
     :param lockstep: lock-step clock (see the module docstring)
+    :param on_start: called at the first SYNC
     """
 
     def __init__(self, plant: Plant, bus: NodeBus, log: LogWriter, *, period_s: float,
-                 lockstep: bool) -> None:
+                 lockstep: bool, on_start: Callable[[], None] | None = None) -> None:
         self.plant = plant
+        self.on_start = on_start
         self.bus = bus
         self.log = log
         self.period_s = period_s
@@ -162,6 +165,8 @@ class PlantNode:
             self.substeps_done = 0
             if self.lockstep and seq > 0:
                 self.plant.advance(self.plant_substeps() * seq)
+            if self.on_start is not None:
+                self.on_start()
         elif self.lockstep:
             self.plant.advance(self.plant_substeps() * (seq - self.last_seq))
         elif arrival is not None:

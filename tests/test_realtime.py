@@ -1,12 +1,16 @@
-"""Tests of drivers/realtime.py's duration histogram and host CPU window (the --rt path is
-covered in test_run)."""
+"""Tests of drivers/realtime.py: the duration histogram, the host CPU window and the idle
+poller (``--rt`` end to end is in test_run)."""
 
 from __future__ import annotations
 
 import math
 import os
+import signal
+import subprocess
+import sys
 import time
 from collections import namedtuple
+from pathlib import Path
 
 import numpy as np
 import psutil
@@ -61,3 +65,60 @@ def test_host_cpu_window_sees_a_busy_cpu() -> None:
     cpus = len(os.sched_getaffinity(0))
     assert shares["busy_share"] is not None and shares["busy_share"] > 0.5 / cpus
     assert shares["steal_share"] is not None and 0.0 <= shares["steal_share"] <= shares["busy_share"]
+
+
+#: pins itself to the last CPU, makes a poller, says its pid, starts it on a line of stdin,
+#: then waits to be killed
+_POLLER_PARENT = """
+import os, sys, time
+from drivers.realtime import IdlePoller
+os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+poller = IdlePoller()
+print(poller.pid, poller.cpu, flush=True)
+sys.stdin.readline()
+poller.start()
+print("started", flush=True)
+time.sleep(60)
+"""
+
+
+def _stat(pid: int) -> tuple[str, int]:
+    """Return the state letter and the CPU time [clock ticks] of process ``pid``."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return fields[0], int(fields[11]) + int(fields[12])
+
+
+def _wait_gone(pid: int, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            if _stat(pid)[0] in "ZX":
+                return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_idle_poller_waits_then_spins_at_sched_idle_on_its_cpu_and_ends_with_its_parent(
+        ) -> None:
+    parent = subprocess.Popen([sys.executable, "-c", _POLLER_PARENT], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    assert parent.stdin is not None and parent.stdout is not None
+    try:
+        pid, cpu = map(int, parent.stdout.readline().split())
+        assert cpu == max(os.sched_getaffinity(0))
+        time.sleep(0.2)
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE
+        assert os.sched_getaffinity(pid) == {cpu}
+        state, ticks = _stat(pid)
+        assert state == "S", "the poller spins before it is started"
+        parent.stdin.write("go\n")
+        parent.stdin.flush()
+        assert parent.stdout.readline().strip() == "started"
+        time.sleep(0.5)
+        assert _stat(pid)[1] - ticks >= 10, "the poller does not spin once started"
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    assert _wait_gone(pid, 5.0), "the poller outlived its parent"

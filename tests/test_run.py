@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -168,6 +169,7 @@ def test_controller_without_plant_times_out_with_a_hint(tmp_path: Path, bus_port
     (["--trajectory", "no-such-trajectory"], "no-such-trajectory"),
     (["--config", "/nonexistent.toml"], "no such file"),
     (["--bus-kwargs", f"hop_limit={REFUSED_HOP_LIMIT}", "-i", "udp_multicast"], "hop_limit"),
+    (["--idle-poll"], "--idle-poll needs --rt"),
 ])
 def test_bad_input_gets_one_line_and_status_2(tmp_path: Path, argv: list[str], text: str
                                               ) -> None:
@@ -196,3 +198,28 @@ def test_scenarios_run_in_real_time(tmp_path: Path, bus_port: int, scenario: str
     assert result.returncode == 0, result.stderr
     truth = read_topic_table(tmp_path / scenario / "plant.mcap", "/plant/truth")
     assert truth["seq"].size > 2000  # real time may skip slots; most cycles are there
+
+
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie counts: it runs no more)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in "ZX"
+    except FileNotFoundError:
+        return True
+
+
+def test_rt_with_idle_poll_runs_pinned_and_leaves_no_poller(tmp_path: Path,
+                                                           bus_port: int) -> None:
+    result = wmr_hil("run", "--rt", "--idle-poll", "--duration", "2", "--config",
+                     tolerant_config(tmp_path), "--bus-kwargs", f"port={bus_port}", "--out",
+                     str(tmp_path / "rt"))
+    assert result.returncode == 0, result.stderr
+    run = json.loads((tmp_path / "rt" / "run.json").read_text())
+    cpus = sorted(os.sched_getaffinity(0))
+    for process, cpu in (("plant", cpus[0]), ("controller", cpus[-1])):
+        text = run[process]["rt"]
+        assert "SCHED_FIFO" in text and f"pinned to CPU {cpu}" in text, text
+        match = re.search(rf"CPU {cpu} kept from idling \(idle poll, pid (\d+)\)", text)
+        assert match, text
+        assert _gone(int(match[1])), f"the {process}'s idle poller outlived it"
+    assert run["controller_stats"]["cycles"] > 1000

@@ -77,7 +77,8 @@ _VALUE_FLAGS = (("interface", "--interface"), ("channel", "--channel"),
                 ("faults", "--faults"), ("drives", "--drives"),
                 ("odrive_protocol", "--odrive-protocol"),
                 ("odrive_encoder_rate_ms", "--odrive-encoder-rate-ms"))
-_SWITCHES = (("lockstep", "--lockstep"), ("log_frames", "--log-frames"), ("rt", "--rt"))
+_SWITCHES = (("lockstep", "--lockstep"), ("log_frames", "--log-frames"), ("rt", "--rt"),
+             ("idle_poll", "--idle-poll"))
 
 
 def _child_args(args: argparse.Namespace, folder: Path, bus_kwargs: dict[str, Any]
