@@ -6,9 +6,10 @@ Tracking error is that of the axle midpoint: the truth's midpoint of the wheel c
 interpolating the truth, for asynchronous drives such as ODrives); heading error is
 θ − θr wrapped to [−π, π). Figures after ``window_start_s`` are the steady state. Timing comes
 from ``/control/cycle``, the host's busy and stolen CPU time over the loop from ``run.json``
-(``controller_stats.host_cpu``); the estimator is the EKF posterior (``/estimator/state``) against the
-truth, and its gate from ``/estimator/innovation``. Faults are the WARNING-or-worse events of
-both ``/events`` channels and the rejected frames of both ``/bus/rejections`` channels.
+(``controller_stats.host_cpu``); the estimator is the EKF posterior (``/estimator/state``)
+against the truth, and its gate from ``/estimator/innovation``. Faults are the
+WARNING-or-worse events of both ``/events`` channels and the rejected frames of both
+``/bus/rejections`` channels.
 
 :class:`RunLogs` reads each topic once and keeps it, so that the summary and the report share
 one pass per topic.

@@ -64,7 +64,8 @@ def test_host_cpu_window_sees_a_busy_cpu() -> None:
     shares = window.shares()
     cpus = len(os.sched_getaffinity(0))
     assert shares["busy_share"] is not None and shares["busy_share"] > 0.5 / cpus
-    assert shares["steal_share"] is not None and 0.0 <= shares["steal_share"] <= shares["busy_share"]
+    steal = shares["steal_share"]
+    assert steal is not None and 0.0 <= steal <= shares["busy_share"]
 
 
 #: pins itself to the last CPU, makes a poller, says its pid, starts it on a line of stdin,
