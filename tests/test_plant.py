@@ -265,7 +265,9 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
             node.on_sync(seq, base + seq * PERIOD_S + delay)
         next_sync = base + 1e-4 + 3 * PERIOD_S
         assert node._next_sync() == pytest.approx(next_sync, abs=1e-9)
-        # before the prepare point: only what the wall clock says is due
+        # before the prepare point: only what the wall clock says is due (the node's own
+        # figure from here on: the sum above may round to the other side of it)
+        next_sync = node._next_sync()
         node._catch_up(next_sync - node.prepare_s - 1e-5)
         assert node.substeps_done < 3 * substeps
         # from it: through the end of the period, ahead of the wall clock
@@ -286,7 +288,8 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
             assert node._prepared is None
             # SYNC 5 when 4 was expected (the controller skipped a slot): a new sample, and
             # the prepared answer's pose fixes go too
-            node._catch_up(next_sync + PERIOD_S - node.prepare_s)
+            assert node._next_sync() == pytest.approx(next_sync + PERIOD_S, abs=1e-9)
+            node._catch_up(node._next_sync() - node.prepare_s)
             assert node._prepared is not None and node._prepared[0] == 4
             fix = node._frame("POSE_FIX_XY", {"x": 1.0, "y": 2.0, "seq": 4})
             node._prepared = (4, [fix], node._prepared[2])
