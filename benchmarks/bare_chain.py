@@ -1,0 +1,140 @@
+"""The SYNC-to-torque floor: the rig's frame exchange with no work between the frames.
+
+A "controller" (this process) and a "plant" (a child process) on one host-local
+udp_multicast bus, through the rig's own :class:`~drivers.bus.NodeBus`, exchange the rig's
+frames of a cycle and nothing else: on each deadline (:class:`DeadlineClock`, the
+controller's sleep-then-spin policy) the controller sends SYNC and polls; the plant, which
+sleeps until the rig's plant would prepare (300 µs, at most 30 % of the period, before the
+next SYNC is due) and polls from then on, answers with IMU, ENCODER_L and ENCODER_R,
+encoded ahead; on the third the controller sends TORQUE_L and TORQUE_R. SYNC-to-torque is measured as the rig measures
+it (the SYNC's send call to the last torque frame's). No estimator, law, integration,
+sampling or logging: the best the rig's latency can be on this machine and bus.
+
+    python -m benchmarks.bare_chain [--rate 1000] [--duration 10] [--rt [--idle-poll]]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+
+from benchmarks.common import free_port
+from controller.timing import DeadlineClock
+from drivers import protocol
+from drivers.bus import HostLocalMulticastBus, NodeBus
+from drivers.realtime import IdlePoller, apply_realtime
+from plant_emulator.node import PREPARE_FRACTION, PREPARE_S
+
+#: the plant's answer to a SYNC, and the controller's reply to that answer
+ANSWER = ("IMU", "ENCODER_L", "ENCODER_R")
+REPLY = ("TORQUE_L", "TORQUE_R")
+
+
+def _frame(name: str) -> can.Message:
+    """A frame of the native protocol with zero values (sizes as on the rig)."""
+    frame = protocol.FRAME_BY_NAME[name]
+    return can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
+                       data=bytes(frame.length))
+
+
+def serve(port: int, rate_hz: float, policy: list[str]) -> None:
+    """The plant's side: answer each SYNC, until the controller's ``NMT`` frame."""
+    apply_realtime("--rt" in policy, cpu=0)
+    poller = IdlePoller() if "--idle-poll" in policy else None
+    bus = NodeBus(HostLocalMulticastBus(port=port), "bare-plant")
+    sync, stop = (protocol.FRAME_BY_NAME[name].frame_id for name in ("SYNC", "NMT"))
+    answer = [_frame(name) for name in ANSWER]
+    period = 1.0 / rate_hz
+    prepare = min(PREPARE_S, PREPARE_FRACTION * period)
+    poll_from = 0.0  # perf_counter time from which to poll: the next SYNC is near
+    print("ready", flush=True)
+    try:
+        while True:
+            wait = poll_from - time.perf_counter()
+            for msg in bus.recv_all(max(0.0, wait)):
+                if msg.arbitration_id == sync:
+                    if poller is not None:
+                        poller.start()
+                    for reply in answer:
+                        bus.send(reply)
+                    arrival = time.perf_counter() - (time.time() - msg.timestamp)
+                    poll_from = arrival + period - prepare
+                elif msg.arbitration_id == stop:
+                    return
+    finally:
+        bus.shutdown()
+
+
+def measure_chain(rate_hz: float, duration_s: float, policy: list[str]
+                  ) -> dict[str, float]:
+    """Run the exchange; return SYNC-to-torque p50/p99/p99.9/max [µs] and the miss share."""
+    port = free_port()
+    plant = subprocess.Popen([sys.executable, "-m", "benchmarks.bare_chain", "--serve",
+                              str(port), "--rate", str(rate_hz), *policy],
+                             stdout=subprocess.PIPE, text=True)
+    assert plant.stdout is not None
+    plant.stdout.readline()  # "ready"
+    apply_realtime("--rt" in policy)
+    poller = IdlePoller() if "--idle-poll" in policy else None
+    bus = NodeBus(HostLocalMulticastBus(port=port), "bare-controller")
+    sync, reply = _frame("SYNC"), [_frame(name) for name in REPLY]
+    answer_ids = {protocol.FRAME_BY_NAME[name].frame_id for name in ANSWER}
+    clock = DeadlineClock(1.0 / rate_hz)
+    n = int(duration_s * rate_hz)
+    latency = np.empty(n)
+    misses = k = 0
+    try:
+        clock.start(time.perf_counter() + 0.05)
+        if poller is not None:
+            poller.start()
+        for i in range(n):
+            clock.wait_until(clock.deadline(k))
+            start = time.perf_counter()
+            bus.send(sync)
+            got = 0
+            limit = clock.deadline(k) + 0.6 / rate_hz  # the rig's sensor wait
+            while got < len(ANSWER) and time.perf_counter() < limit:
+                got += sum(msg.arbitration_id in answer_ids for msg in bus.recv_all(0.0))
+            for msg in reply:
+                bus.send(msg)
+            latency[i] = (time.perf_counter() - start) * 1e6
+            nxt = clock.next_slot(k, time.perf_counter())
+            misses += nxt - k - 1
+            k = nxt
+        bus.send(_frame("NMT"))
+    finally:
+        bus.shutdown()
+        plant.wait(timeout=10)
+    return {"latency_p50_us": float(np.percentile(latency, 50)),
+            "latency_p99_us": float(np.percentile(latency, 99)),
+            "latency_p999_us": float(np.percentile(latency, 99.9)),
+            "latency_max_us": float(latency.max()), "miss_share": misses / max(1, k)}
+
+
+def main() -> None:
+    """Print the floor as JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--rt", action="store_true", help="the rig's --rt policy")
+    parser.add_argument("--idle-poll", action="store_true",
+                        help="with --rt: keep the CPUs from idling, as the rig's --idle-poll")
+    parser.add_argument("--serve", type=int, metavar="PORT", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.idle_poll and not args.rt:
+        parser.error("--idle-poll needs --rt")
+    policy = [flag for flag, on in (("--rt", args.rt), ("--idle-poll", args.idle_poll)) if on]
+    if args.serve is not None:
+        serve(args.serve, args.rate, policy)
+        return
+    print(json.dumps(measure_chain(args.rate, args.duration, policy)))
+
+
+if __name__ == "__main__":
+    main()
