@@ -6,10 +6,11 @@ synchronous drives (``native``) each cycle k is (DESIGN.md, "Two clocks"):
 1. wait for slot k's absolute deadline (real time) — or not at all (lock-step);
 2. send SYNC k; the plant samples its sensors on it;
 3. collect the sensor frames of seq k (encoders, gyro; pose fixes whenever they come);
-4. EKF step (odometry and gyro), reference at t = k * period, tracking law;
+4. EKF step (odometry and gyro), reference at t = k * period (sampled in the slack of
+   cycle k - 1), tracking law;
 5. send the torques for seq k; then apply the delayed pose fixes that came in (the
-   EKF re-propagates them from their sample time), log the cycle and do housekeeping in
-   the slack.
+   EKF re-propagates them from their sample time), sample the next cycle's reference, log
+   the cycle and do housekeeping in the slack.
 
 With asynchronous drives (``odrive``: the drives stream their encoder estimates on their own
 clock, there is no SYNC and no other sensor) steps 2–3 become: drain the bus and take the
@@ -392,6 +393,8 @@ class ControllerNode:
         gc_disabled = not gc.isenabled()
         hb_every = max(1, int(round(HEARTBEAT_S / self.period_s)))
         next_heartbeat = 0
+        # (cycle, its reference), sampled in the slack of the cycle before
+        ref_ahead: tuple[int, Reference] | None = None
         while k < self.cycles:
             self.seq = k
             self.drives.begin_cycle(k)
@@ -420,7 +423,8 @@ class ControllerNode:
                 est = self.estimator.step(k, angles, None, self.fixes)
                 self.fixes = []
             t = k * self.period_s
-            ref = self.trajectory.sample(t)
+            ref = ref_ahead[1] if ref_ahead is not None and ref_ahead[0] == k else \
+                self.trajectory.sample(t)
             cmd = self._command(wheels, angles, est, ref)
             sent = self.drives.command(cmd.tau1, cmd.tau2)
             t_done = time.perf_counter()
@@ -454,7 +458,9 @@ class ControllerNode:
                 err = math.hypot(est.x - ref.x_m, est.y - ref.y_m) if est.valid else float("nan")
                 self.progress(t, self.cycles * self.period_s, err, self.stats.deadline_misses)
                 next_progress = t_done + 0.5
-            # slack: logging and housekeeping, never past the next deadline's spin window
+            # slack: the next cycle's reference (off its SYNC-to-torque path), logging and
+            # housekeeping, never past the next deadline's spin window
+            ref_ahead = (nxt, self.trajectory.sample(nxt * self.period_s))
             budget = (self.clock.deadline(nxt) - self.clock.spin_s - 100e-6
                       - time.perf_counter())
             if self.lockstep:
