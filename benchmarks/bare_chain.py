@@ -24,11 +24,10 @@ import time
 import can
 import numpy as np
 
-from benchmarks.common import free_port
+from benchmarks.common import add_policy_arguments, apply_policy, free_port, policy_flags
 from controller.timing import DeadlineClock
 from drivers import protocol
 from drivers.bus import HostLocalMulticastBus, NodeBus
-from drivers.realtime import IdlePoller, apply_realtime
 from plant_emulator.node import PREPARE_FRACTION, PREPARE_S
 
 #: the plant's answer to a SYNC, and the controller's reply to that answer
@@ -45,8 +44,7 @@ def _frame(name: str) -> can.Message:
 
 def serve(port: int, rate_hz: float, policy: list[str]) -> None:
     """The plant's side: answer each SYNC, until the controller's ``NMT`` frame."""
-    apply_realtime("--rt" in policy, cpu=0)
-    poller = IdlePoller() if "--idle-poll" in policy else None
+    _, poller = apply_policy(policy, cpu=0)
     bus = NodeBus(HostLocalMulticastBus(port=port), "bare-plant")
     sync, stop = (protocol.FRAME_BY_NAME[name].frame_id for name in ("SYNC", "NMT"))
     answer = [_frame(name) for name in ANSWER]
@@ -80,8 +78,7 @@ def measure_chain(rate_hz: float, duration_s: float, policy: list[str]
                              stdout=subprocess.PIPE, text=True)
     assert plant.stdout is not None
     plant.stdout.readline()  # "ready"
-    apply_realtime("--rt" in policy)
-    poller = IdlePoller() if "--idle-poll" in policy else None
+    _, poller = apply_policy(policy)
     bus = NodeBus(HostLocalMulticastBus(port=port), "bare-controller")
     sync, reply = _frame("SYNC"), [_frame(name) for name in REPLY]
     answer_ids = {protocol.FRAME_BY_NAME[name].frame_id for name in ANSWER}
@@ -122,14 +119,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--duration", type=float, default=10.0)
-    parser.add_argument("--rt", action="store_true", help="the rig's --rt policy")
-    parser.add_argument("--idle-poll", action="store_true",
-                        help="with --rt: keep the CPUs from idling, as the rig's --idle-poll")
+    add_policy_arguments(parser)
     parser.add_argument("--serve", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.idle_poll and not args.rt:
-        parser.error("--idle-poll needs --rt")
-    policy = [flag for flag, on in (("--rt", args.rt), ("--idle-poll", args.idle_poll)) if on]
+    policy = policy_flags(parser, args)
     if args.serve is not None:
         serve(args.serve, args.rate, policy)
         return

@@ -16,8 +16,9 @@ import time
 
 import numpy as np
 
+from benchmarks.common import add_policy_arguments, apply_policy, policy_flags
 from controller.timing import DeadlineClock
-from drivers.realtime import HostCpuWindow, IdlePoller, apply_realtime
+from drivers.realtime import HostCpuWindow
 
 
 def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float | None]:
@@ -52,15 +53,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--duration", type=float, default=10.0)
-    parser.add_argument("--rt", action="store_true", help="the controller's --rt policy")
-    parser.add_argument("--idle-poll", action="store_true",
-                        help="with --rt: keep the CPU from idling, as the rig's --idle-poll")
+    add_policy_arguments(parser)
     args = parser.parse_args()
-    if args.idle_poll and not args.rt:
-        parser.error("--idle-poll needs --rt")
-    apply_realtime(args.rt)
-    if args.idle_poll:
-        IdlePoller().start()
+    _, poller = apply_policy(policy_flags(parser, args))
+    if poller is not None:
+        poller.start()
     print(json.dumps(measure_floor(args.rate, args.duration)))
 
 

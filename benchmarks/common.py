@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import socket
 from pathlib import Path
+
+from drivers.realtime import IdlePoller, apply_realtime
 
 
 def free_port() -> int:
@@ -19,3 +22,28 @@ def publish(text: str, path: Path, write: bool) -> None:
     if write:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text)
+
+
+def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the rig's real-time policy flags, ``--rt`` and ``--idle-poll``."""
+    parser.add_argument("--rt", action="store_true", help="the rig's --rt policy")
+    parser.add_argument("--idle-poll", action="store_true",
+                        help="with --rt: keep the CPU from idling, as the rig's --idle-poll")
+
+
+def policy_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
+    """Return the policy flags given in ``args``; exit with usage if ``--idle-poll`` lacks
+    ``--rt``."""
+    if args.idle_poll and not args.rt:
+        parser.error("--idle-poll needs --rt")
+    return [flag for flag, on in (("--rt", args.rt), ("--idle-poll", args.idle_poll)) if on]
+
+
+def apply_policy(flags: list[str], cpu: int | None = None) -> tuple[str, IdlePoller | None]:
+    """Apply the policy ``flags`` to this process (``cpu``: as :func:`apply_realtime`);
+    return what was granted, in words, and the idle poller, not started yet."""
+    granted = apply_realtime("--rt" in flags, cpu=cpu)
+    if "--idle-poll" not in flags:
+        return granted, None
+    poller = IdlePoller()
+    return f"{granted}; {poller.describe()}", poller

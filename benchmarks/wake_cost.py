@@ -26,9 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import publish
+from benchmarks.common import add_policy_arguments, apply_policy, policy_flags, publish
 from controller.timing import DeadlineClock
-from drivers.realtime import IdlePoller, apply_realtime
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
 #: values in the controller's row group of a plain cycle (cycle, reference, state, command,
@@ -76,17 +75,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0, help="wake-ups per second")
     parser.add_argument("--samples", type=int, default=3000, help="per piece and way")
-    parser.add_argument("--rt", action="store_true", help="the controller's --rt policy")
-    parser.add_argument("--idle-poll", action="store_true",
-                        help="with --rt: keep the CPU from idling, as the rig's --idle-poll")
+    add_policy_arguments(parser)
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/wake_cost[-rt[-idle-poll]].md")
     args = parser.parse_args()
-    if args.idle_poll and not args.rt:
-        parser.error("--idle-poll needs --rt")
-    policy = apply_realtime(args.rt)
-    if args.idle_poll:
-        IdlePoller().start()
+    flags = policy_flags(parser, args)
+    policy, poller = apply_policy(flags)
+    if poller is not None:
+        poller.start()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sink.bind(("127.0.0.1", 0))
@@ -108,11 +104,10 @@ def main() -> None:
     command = shlex.join(["python", "-m", "benchmarks.wake_cost", *sys.argv[1:]])
     text = (f"Cost of work right after a wake-up at {args.rate:.0f} Hz against a tight loop, "
             f"{args.samples} samples each, {platform.machine()} "
-            f"{platform.python_implementation()} {platform.python_version()}, {policy}"
-            f"{'; idle poll' if args.idle_poll else ''}, `{command}`.\n\n"
+            f"{platform.python_implementation()} {platform.python_version()}, {policy}, "
+            f"`{command}`.\n\n"
             + "\n".join(lines) + "\n")
-    name = "-".join(["wake_cost", *(["rt"] if args.rt else []),
-                     *(["idle-poll"] if args.idle_poll else [])])
+    name = "-".join(["wake_cost", *(flag[2:] for flag in flags)])
     publish(text, DOCS / f"{name}.md", args.write)
 
 
