@@ -6,9 +6,10 @@ frames of a cycle and nothing else: on each deadline (:class:`DeadlineClock`, th
 controller's sleep-then-spin policy) the controller sends SYNC and polls; the plant, which
 sleeps until the rig's plant would prepare (300 µs, at most 30 % of the period, before the
 next SYNC is due) and polls from then on, answers with IMU, ENCODER_L and ENCODER_R,
-encoded ahead; on the third the controller sends TORQUE_L and TORQUE_R. SYNC-to-torque is measured as the rig measures
-it (the SYNC's send call to the last torque frame's). No estimator, law, integration,
-sampling or logging: the best the rig's latency can be on this machine and bus.
+encoded ahead; on the third the controller sends TORQUE_L and TORQUE_R. SYNC-to-torque is
+measured as the rig measures it (the SYNC's send call to the last torque frame's). No
+estimator, law, integration, sampling or logging: the best the rig's latency can be on this
+machine and bus.
 
     python -m benchmarks.bare_chain [--rate 1000] [--duration 10] [--rt [--idle-poll]]
 """
