@@ -25,10 +25,11 @@ import time
 import can
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, apply_policy, free_port, policy_flags
+from benchmarks.common import add_policy_arguments, free_port, policy_flags
 from controller.timing import DeadlineClock
 from drivers import protocol
 from drivers.bus import HostLocalMulticastBus, NodeBus
+from drivers.realtime import apply_policy
 from plant_emulator.node import PREPARE_FRACTION, PREPARE_S
 
 #: the plant's answer to a SYNC, and the controller's reply to that answer
@@ -45,7 +46,7 @@ def _frame(name: str) -> can.Message:
 
 def serve(port: int, rate_hz: float, policy: list[str]) -> None:
     """The plant's side: answer each SYNC, until the controller's ``NMT`` frame."""
-    _, poller = apply_policy(policy, cpu=0)
+    _, poller = apply_policy("--rt" in policy, "--idle-poll" in policy, cpu=0)
     bus = NodeBus(HostLocalMulticastBus(port=port), "bare-plant")
     sync, stop = (protocol.FRAME_BY_NAME[name].frame_id for name in ("SYNC", "NMT"))
     answer = [_frame(name) for name in ANSWER]
@@ -79,7 +80,7 @@ def measure_chain(rate_hz: float, duration_s: float, policy: list[str]
                              stdout=subprocess.PIPE, text=True)
     assert plant.stdout is not None
     plant.stdout.readline()  # "ready"
-    _, poller = apply_policy(policy)
+    _, poller = apply_policy("--rt" in policy, "--idle-poll" in policy)
     bus = NodeBus(HostLocalMulticastBus(port=port), "bare-controller")
     sync, reply = _frame("SYNC"), [_frame(name) for name in REPLY]
     answer_ids = {protocol.FRAME_BY_NAME[name].frame_id for name in ANSWER}

@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, apply_policy, policy_flags
+from benchmarks.common import add_policy_arguments, policy_flags
 from controller.timing import DeadlineClock
-from drivers.realtime import HostCpuWindow
+from drivers.realtime import HostCpuWindow, apply_policy
 
 
 def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float | None]:
@@ -55,7 +55,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0)
     add_policy_arguments(parser)
     args = parser.parse_args()
-    _, poller = apply_policy(policy_flags(parser, args))
+    policy_flags(parser, args)  # refuses --idle-poll without --rt
+    _, poller = apply_policy(args.rt, args.idle_poll)
     if poller is not None:
         poller.start()
     print(json.dumps(measure_floor(args.rate, args.duration)))

@@ -6,7 +6,8 @@ import argparse
 import socket
 from pathlib import Path
 
-from drivers.realtime import IdlePoller, apply_realtime
+#: the rig's real-time policy flags, as the benchmarks pass them on and name their tables
+POLICY_FLAGS = ("--rt", "--idle-poll")
 
 
 def free_port() -> int:
@@ -36,14 +37,4 @@ def policy_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> l
     ``--rt``."""
     if args.idle_poll and not args.rt:
         parser.error("--idle-poll needs --rt")
-    return [flag for flag, on in (("--rt", args.rt), ("--idle-poll", args.idle_poll)) if on]
-
-
-def apply_policy(flags: list[str], cpu: int | None = None) -> tuple[str, IdlePoller | None]:
-    """Apply the policy ``flags`` to this process (``cpu``: as :func:`apply_realtime`);
-    return what was granted, in words, and the idle poller, not started yet."""
-    granted = apply_realtime("--rt" in flags, cpu=cpu)
-    if "--idle-poll" not in flags:
-        return granted, None
-    poller = IdlePoller()
-    return f"{granted}; {poller.describe()}", poller
+    return [flag for flag, on in zip(POLICY_FLAGS, (args.rt, args.idle_poll)) if on]

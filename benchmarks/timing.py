@@ -29,12 +29,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import free_port, publish
+from benchmarks.common import POLICY_FLAGS, free_port, publish
 from logs.summary import summarize_run
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
-#: the real-time policy flags that go to the floor as well; each names its own table
-POLICY_FLAGS = ("--rt", "--idle-poll")
 
 
 

@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, apply_policy, policy_flags, publish
+from benchmarks.common import add_policy_arguments, policy_flags, publish
 from controller.timing import DeadlineClock
+from drivers.realtime import apply_policy
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
 #: values in the controller's row group of a plain cycle (cycle, reference, state, command,
@@ -80,7 +81,7 @@ def main() -> None:
                         help=f"also write {DOCS}/wake_cost[-rt[-idle-poll]].md")
     args = parser.parse_args()
     flags = policy_flags(parser, args)
-    policy, poller = apply_policy(flags)
+    policy, poller = apply_policy(args.rt, args.idle_poll)
     if poller is not None:
         poller.start()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink, \

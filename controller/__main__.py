@@ -29,7 +29,7 @@ from drivers.cli import (
 )
 from drivers.errors import WmrError
 from drivers.faults import load_faults, wrap_bus
-from drivers.realtime import HostCpuWindow, IdlePoller, apply_realtime
+from drivers.realtime import HostCpuWindow, apply_policy
 from drivers.robot import dataclass_from_mapping
 from logs.writer import LogWriter
 
@@ -97,10 +97,7 @@ def run(args: argparse.Namespace) -> int:
                         **dict(options.tables.get("estimator", {})))
     safety = dataclass_from_mapping(SafetyLimits, options.tables.get("safety", {}), "safety")
     faults = load_faults(options.faults, options.tables.get("faults"))
-    rt_text = apply_realtime(options.rt)
-    poller = IdlePoller() if options.idle_poll else None
-    if poller is not None:
-        rt_text += "; " + poller.describe()
+    rt_text, poller = apply_policy(options.rt, options.idle_poll)
     folder = prepare_run_folder(options.out)
     initial_pose = parse_pose(args.initial_pose) if args.initial_pose else None
     accept = accepted_ids(options.drives, description)

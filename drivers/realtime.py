@@ -52,12 +52,24 @@ def apply_realtime(requested: bool, cpu: int | None = None, priority: int = 50) 
     return "rt: " + "; ".join(granted)
 
 
+def apply_policy(rt: bool, idle_poll: bool, cpu: int | None = None
+                 ) -> tuple[str, IdlePoller | None]:
+    """:func:`apply_realtime`, then, with ``idle_poll``, an :class:`IdlePoller` (not started
+    yet); return what was granted, in words, and the poller."""
+    granted = apply_realtime(rt, cpu)
+    if not idle_poll:
+        return granted, None
+    poller = IdlePoller()
+    return f"{granted}; {poller.describe()}", poller
+
+
 class IdlePoller:
     """Keeps this process's CPU from idling: a forked busy loop at ``SCHED_IDLE`` pinned to it.
 
     The kernel's ``idle=poll`` in user space, for virtual machines without guest
     halt-polling: a virtual CPU that halts pays for its next wake-up with an exit to the
-    hypervisor and cold caches, and the loop's first ~100 µs after a sleep run 3-5x slower.
+    hypervisor and cold caches, and the loop's first microseconds after a sleep run 2-4x
+    slower (``benchmarks.wake_cost``).
     Any other task of the CPU preempts the poller at once; it burns the rest of the CPU's
     time. Made before the log writer (whose sink it must not inherit), started with
     :meth:`start`; it ends with :meth:`stop`, at the process's exit, or, if the process is

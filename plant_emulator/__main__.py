@@ -21,7 +21,7 @@ from drivers.cli import (
     update_run_json,
 )
 from drivers.faults import load_faults, wrap_bus
-from drivers.realtime import IdlePoller, apply_realtime
+from drivers.realtime import apply_policy
 from drivers.robot import load_robot
 from logs.writer import LogWriter
 from plant_emulator.node import ACCEPTED_FRAMES, PlantNode, plant_log_path
@@ -75,10 +75,7 @@ def run(args: argparse.Namespace) -> int:
         start = parse_pose(args.start_pose, "--start-pose")
         state = initial_state(start, DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
     faults = load_faults(options.faults, options.tables.get("faults"))
-    rt_text = apply_realtime(options.rt, cpu=0)
-    poller = IdlePoller() if options.idle_poll else None
-    if poller is not None:
-        rt_text += "; " + poller.describe()
+    rt_text, poller = apply_policy(options.rt, options.idle_poll, cpu=0)
     folder = prepare_run_folder(options.out)
     plant = Plant(scenario, state, options.period_s, options.seed, faults=faults.devices)
     if options.drives == "odrive":

@@ -1,9 +1,11 @@
-"""Shared fixtures: a free UDP port per test for the host-local bus."""
+"""Shared fixtures and helpers: a free UDP port per test for the host-local bus; a process's
+state from /proc."""
 
 from __future__ import annotations
 
 import signal
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -19,6 +21,23 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+def process_stat(pid: int) -> tuple[str, int]:
+    """Return the state letter and the CPU time [clock ticks] of process ``pid``.
+
+    :raises FileNotFoundError: when there is no such process
+    """
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return fields[0], int(fields[11]) + int(fields[12])
+
+
+def process_ended(pid: int) -> bool:
+    """Whether process ``pid`` runs no more (gone, or a zombie not reaped yet)."""
+    try:
+        return process_stat(pid)[0] in "ZX"
+    except FileNotFoundError:
+        return True
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 from collections import namedtuple
-from pathlib import Path
 
 import numpy as np
 import psutil
@@ -19,6 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.realtime import DurationHistogram, HostCpuWindow
+from tests.conftest import process_ended, process_stat
 
 
 @given(st.lists(st.floats(min_value=0.0, max_value=0.05), min_size=1, max_size=400),
@@ -83,22 +83,13 @@ time.sleep(60)
 """
 
 
-def _stat(pid: int) -> tuple[str, int]:
-    """Return the state letter and the CPU time [clock ticks] of process ``pid``."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return fields[0], int(fields[11]) + int(fields[12])
-
-
-def _wait_gone(pid: int, timeout_s: float) -> bool:
+def _wait_ended(pid: int, timeout_s: float) -> bool:
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        try:
-            if _stat(pid)[0] in "ZX":
-                return True
-        except FileNotFoundError:
-            return True
+    while not process_ended(pid):
+        if time.monotonic() > end:
+            return False
         time.sleep(0.02)
-    return False
+    return True
 
 
 def test_idle_poller_waits_then_spins_at_sched_idle_on_its_cpu_and_ends_with_its_parent(
@@ -112,14 +103,14 @@ def test_idle_poller_waits_then_spins_at_sched_idle_on_its_cpu_and_ends_with_its
         time.sleep(0.2)
         assert os.sched_getscheduler(pid) == os.SCHED_IDLE
         assert os.sched_getaffinity(pid) == {cpu}
-        state, ticks = _stat(pid)
+        state, ticks = process_stat(pid)
         assert state == "S", "the poller spins before it is started"
         parent.stdin.write("go\n")
         parent.stdin.flush()
         assert parent.stdout.readline().strip() == "started"
         time.sleep(0.5)
-        assert _stat(pid)[1] - ticks >= 10, "the poller does not spin once started"
+        assert process_stat(pid)[1] - ticks >= 10, "the poller does not spin once started"
     finally:
         parent.send_signal(signal.SIGKILL)
         parent.wait()
-    assert _wait_gone(pid, 5.0), "the poller outlived its parent"
+    assert _wait_ended(pid, 5.0), "the poller outlived its parent"

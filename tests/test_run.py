@@ -15,6 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from logs.reader import read_topic_table
+from tests.conftest import process_ended
 
 pytestmark = pytest.mark.slow
 
@@ -200,14 +201,6 @@ def test_scenarios_run_in_real_time(tmp_path: Path, bus_port: int, scenario: str
     assert truth["seq"].size > 2000  # real time may skip slots; most cycles are there
 
 
-def _gone(pid: int) -> bool:
-    """Whether process ``pid`` has ended (a zombie counts: it runs no more)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in "ZX"
-    except FileNotFoundError:
-        return True
-
-
 def test_rt_with_idle_poll_runs_pinned_and_leaves_no_poller(tmp_path: Path,
                                                            bus_port: int) -> None:
     result = wmr_hil("run", "--rt", "--idle-poll", "--duration", "2", "--config",
@@ -221,5 +214,5 @@ def test_rt_with_idle_poll_runs_pinned_and_leaves_no_poller(tmp_path: Path,
         assert "SCHED_FIFO" in text and f"pinned to CPU {cpu}" in text, text
         match = re.search(rf"CPU {cpu} kept from idling \(idle poll, pid (\d+)\)", text)
         assert match, text
-        assert _gone(int(match[1])), f"the {process}'s idle poller outlived it"
+        assert process_ended(int(match[1])), f"the {process}'s idle poller outlived it"
     assert run["controller_stats"]["cycles"] > 1000
