@@ -190,11 +190,12 @@ class HostLocalMulticastBus(UdpMulticastBus):
 
     Frames are python-can's own msgpack datagrams, so the framing is that of the stock
     interface; only the socket's interface and hop limit differ. Receiving is leaner than the
-    stock bus's (measured: draining three frames and two echoes after a sleep, 110 us
-    against 165 us): a queued datagram is read without a ``select`` first, its kernel receive
-    time comes with it, and datagrams from :attr:`own_channel` are dropped before they are
-    decoded. A datagram that is not a python-can frame is dropped and counted in
-    :attr:`undecodable` (the stock bus raises, which would end the run).
+    stock bus's: :meth:`recv_batch` reads every queued datagram in one pass, without a
+    ``select`` first and without the exception of an empty read at the end; the kernel's
+    receive time comes with each datagram, and those from :attr:`own_channel` are dropped
+    before they are decoded (``benchmarks.bus_io``). A datagram that is not a python-can frame
+    is dropped and counted in :attr:`undecodable` (the stock bus raises, which would end the
+    run).
 
     :param channel: IPv4 multicast group, e.g. ``239.74.163.2``
     :param port: UDP port; parallel runs must use distinct ports
@@ -211,9 +212,13 @@ class HostLocalMulticastBus(UdpMulticastBus):
             ) from None
         self._can_protocol = can.CanProtocol.CAN_20
         self._socket = self._multicast._socket
+        self._queued = select.poll()
+        self._queued.register(self._socket, select.POLLIN)
         self._packer = msgpack.Packer(use_bin_type=True)
         self._own_channel: str | None = None
         self._own_marker: bytes | None = None
+        #: frames read by :meth:`recv_batch` for :meth:`recv`, not yet returned
+        self._unread: list[can.Message] = []
         #: datagrams from :attr:`own_channel` dropped undecoded (the interface's echoes)
         self.echoes = 0
         #: datagrams on the port that are not python-can frames, dropped
@@ -236,37 +241,70 @@ class HostLocalMulticastBus(UdpMulticastBus):
         if msg.is_fd:
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
         # python-can's pack_message, with one Packer kept (3-4 us less a frame)
-        self._multicast.send(self._packer.pack({
+        data = self._packer.pack({
             "timestamp": msg.timestamp, "arbitration_id": msg.arbitration_id,
             "is_extended_id": msg.is_extended_id, "is_remote_frame": msg.is_remote_frame,
             "is_error_frame": msg.is_error_frame, "channel": msg.channel, "dlc": msg.dlc,
             "data": msg.data, "is_fd": msg.is_fd, "bitrate_switch": msg.bitrate_switch,
-            "error_state_indicator": msg.error_state_indicator}), timeout)
+            "error_state_indicator": msg.error_state_indicator})
+        if timeout is not None:  # python-can's send, with its timeout handling
+            self._multicast.send(data, timeout)
+            return
+        try:  # blocking, as python-can's send without a timeout, one call less
+            self._socket.sendto(data, self._multicast._send_destination)
+        except OSError as error:
+            raise can.CanOperationError("failed to send via socket") from error
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        sock = self._socket
-        multicast = self._multicast
+    def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        """Wait up to ``timeout`` seconds (None: for ever) for a frame, then return it and
+        every other frame queued, in order (possibly none).
+
+        One pass over the socket for all of them, instead of a :meth:`recv` each
+        (``benchmarks.bus_io``); the bus's ``can_filters`` apply as in :meth:`recv`.
+        """
+        frames = self._unread
+        self._unread = []
         deadline = None if timeout is None else time.perf_counter() + timeout
         while True:
+            self._read_queued(frames)
+            if frames:
+                return frames
+            wait = None if deadline is None else deadline - time.perf_counter()
+            if wait is not None and wait <= 0.0:
+                return frames
+            try:
+                if not select.select([self._socket], [], [], wait)[0]:
+                    return frames
+            except OSError as error:
+                raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {error}"
+                                            ) from error
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if not self._unread:
+            self._unread = self.recv_batch(timeout)
+            if not self._unread:
+                return None, True
+        return self._unread.pop(0), True  # filtered already
+
+    def _read_queued(self, frames: list[can.Message]) -> None:
+        """Append the frames of every datagram queued on the socket to ``frames`` (those
+        that pass the bus's filters), without waiting."""
+        sock = self._socket
+        multicast = self._multicast
+        marker = self._own_marker
+        filtered = self._filters is not None
+        queued = self._queued.poll
+        while queued(0):  # cheaper than the exception of an empty read (3 against 12 us)
             try:
                 data, ancillary, _, _ = sock.recvmsg(
                     multicast.max_buffer, multicast.received_ancillary_buffer_size,
                     socket.MSG_DONTWAIT)
             except BlockingIOError:
-                wait = None if deadline is None else deadline - time.perf_counter()
-                if wait is not None and wait <= 0.0:
-                    return None, False
-                try:
-                    if not select.select([sock], [], [], wait)[0]:
-                        return None, False
-                except OSError as error:
-                    raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {error}"
-                                                ) from error
-                continue
+                return
             except OSError as error:
                 raise can.CanOperationError(f"Failed to receive from IP/UDP socket: {error}"
                                             ) from error
-            if self._own_marker is not None and self._own_marker in data:
+            if marker is not None and marker in data:
                 self.echoes += 1
                 continue
             if ancillary:
@@ -280,8 +318,9 @@ class HostLocalMulticastBus(UdpMulticastBus):
             except Exception:  # noqa: BLE001 - not a python-can datagram: no CAN frame either
                 self.undecodable += 1
                 continue
-            if not msg.is_fd:  # a CAN 2.0 bus does not see FD frames
-                return msg, False
+            # a CAN 2.0 bus does not see FD frames
+            if not msg.is_fd and (not filtered or self._matches_filters(msg)):
+                frames.append(msg)
 
 
 def open_can_bus(choice: BusChoice, can_filters: Sequence[dict[str, int]] | None = None
@@ -329,8 +368,11 @@ class NodeBus:
         self.sent = 0
         self.received = 0
         self._echoes = 0
+        #: the bus's own drain of every queued frame, if it has one
+        self._recv_batch: Callable[[float | None], list[can.Message]] | None = None
         if isinstance(bus, HostLocalMulticastBus):  # it drops them before decoding
             bus.own_channel = tag
+            self._recv_batch = bus.recv_batch
 
     @property
     def echoes(self) -> int:
@@ -351,17 +393,23 @@ class NodeBus:
 
         :returns: the frames received, own echoes removed (possibly empty)
         """
+        if self._recv_batch is not None:
+            received = self._recv_batch(timeout)
+        else:
+            received = []
+            msg = self.bus.recv(timeout)
+            while msg is not None:
+                received.append(msg)
+                msg = self.bus.recv(0.0)
         frames: list[can.Message] = []
-        msg = self.bus.recv(timeout)
-        while msg is not None:
+        for msg in received:
             if msg.channel == self.tag:
                 self._echoes += 1
             else:
-                self.received += 1
                 frames.append(msg)
                 if self.hook is not None:
                     self.hook(msg, "rx")
-            msg = self.bus.recv(0.0)
+        self.received += len(frames)
         return frames
 
     def cycle_answered(self, seq: int) -> bool:

@@ -189,3 +189,61 @@ def test_missing_socketcan_channel_says_how_to_create_it() -> None:
     from drivers.bus import BusChoice, open_can_bus
     with pytest.raises(BusUnavailableError, match="ip link add dev vcan9 type vcan"):
         open_can_bus(BusChoice("socketcan", "vcan9", {}, "test"))
+
+
+def test_a_batch_read_applies_the_bus_filters_and_recv_keeps_the_order(bus_port: int) -> None:
+    filtered = HostLocalMulticastBus(DEFAULT_GROUP, bus_port, can_filters=[
+        {"can_id": 0x180, "can_mask": 0x7F0, "extended": False}])
+    peer = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)
+    try:
+        for i, frame_id in enumerate((0x181, 0x201, 0x182, 0x183, 0x301, 0x184)):
+            peer.send(can.Message(arbitration_id=frame_id, data=bytes([i]),
+                                  is_extended_id=False))
+        time.sleep(0.05)
+        # recv reads the whole queue at once and hands the rest out one by one, in order
+        first = filtered.recv(0.5)
+        assert first is not None and first.arbitration_id == 0x181
+        peer.send(can.Message(arbitration_id=0x185, data=b"\x09", is_extended_id=False))
+        time.sleep(0.05)
+        rest = filtered.recv_batch(0.0)
+        assert [m.arbitration_id for m in rest] == [0x182, 0x183, 0x184, 0x185]
+        assert filtered.recv_batch(0.05) == []
+        assert filtered.recv(0.0) is None
+    finally:
+        filtered.shutdown()
+        peer.shutdown()
+
+
+def test_recv_batch_waits_for_the_first_frame_then_takes_what_is_queued(bus_port: int) -> None:
+    bus = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)
+    peer = HostLocalMulticastBus(DEFAULT_GROUP, bus_port)
+    try:
+        start = time.perf_counter()
+        assert bus.recv_batch(0.05) == []
+        assert time.perf_counter() - start >= 0.05
+        peer.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+        peer.send(can.Message(arbitration_id=0x182, data=b"\x02", is_extended_id=False))
+        got = bus.recv_batch(None)  # the first one ends the wait
+        while len(got) < 2:  # the second may not be queued yet at that moment
+            got += bus.recv_batch(1.0)
+        assert [m.arbitration_id for m in got] == [0x181, 0x182]
+        assert all(m.timestamp > 0 for m in got)
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
+def test_node_bus_on_another_interface_drains_frame_by_frame() -> None:
+    # python-can's virtual bus has no batch read: NodeBus falls back to recv per frame
+    channel = f"wmr-test-{time.monotonic_ns()}"
+    a = NodeBus(can.Bus(interface="virtual", channel=channel), "a")
+    b = NodeBus(can.Bus(interface="virtual", channel=channel), "b")
+    try:
+        for i in range(3):
+            a.send(can.Message(arbitration_id=0x181 + i, data=b"", is_extended_id=False))
+        assert [m.arbitration_id for m in b.recv_all(0.5)] == [0x181, 0x182, 0x183]
+        assert b.received == 3
+        assert b.recv_all(0.01) == []
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -1,0 +1,128 @@
+"""What the rig's bus calls cost right after the loop wakes, on the host-local bus.
+
+The controller's side of a cycle on udp_multicast, through the rig's :class:`NodeBus`: send
+one frame; and read a cycle's answer (the plant's three frames, with the node's own two
+torque echoes queued before them), once with the bus's batch read (one pass over the
+socket, what :meth:`NodeBus.recv_all` does) and once with python-can's ``recv`` per frame
+(what a plain python-can bus offers). "After a wake" is on the controller's schedule:
+:class:`DeadlineClock` sleeps, spins the last stretch, and the call starts at the deadline;
+the answer is sent in the sleep before.
+
+    python -m benchmarks.bus_io [--rate 1000] [--samples 3000] [--rt [--idle-poll]] [--write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Callable
+
+import can
+import numpy as np
+
+from benchmarks.common import add_policy_arguments, free_port, policy_flags, publish
+from benchmarks.wake_cost import DOCS
+from controller.timing import DeadlineClock
+from drivers import protocol
+from drivers.bus import HostLocalMulticastBus, NodeBus
+from drivers.realtime import apply_policy
+
+#: the plant's answer to a SYNC, and the controller's frames whose echoes precede it
+ANSWER = ("IMU", "ENCODER_L", "ENCODER_R")
+OWN = ("TORQUE_L", "TORQUE_R")
+
+
+def _frame(name: str) -> can.Message:
+    frame = protocol.FRAME_BY_NAME[name]
+    return can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
+                       data=bytes(frame.length))
+
+
+def _per_frame(bus: can.BusABC) -> list[can.Message]:
+    """Drain ``bus`` with python-can's ``recv``, one call a frame."""
+    frames = []
+    while (msg := bus.recv(0.0)) is not None:
+        frames.append(msg)
+    return frames
+
+
+def measure(work: Callable[[], object], before: Callable[[], None], samples: int,
+            clock: DeadlineClock) -> np.ndarray:
+    """Return ``samples`` durations [µs] of ``work``, each started at a deadline of
+    ``clock``; ``before`` runs ahead of the wait."""
+    out = np.empty(samples)
+    k = 0
+    clock.start(time.perf_counter() + 0.01)
+    for i in range(samples):
+        before()
+        clock.wait_until(clock.deadline(k))
+        k = clock.next_slot(k, time.perf_counter())
+        start = time.perf_counter()
+        work()
+        out[i] = (time.perf_counter() - start) * 1e6
+    return out
+
+
+def main() -> None:
+    """Measure each call and print (``--write``: store) the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rate", type=float, default=1000.0, help="wake-ups per second")
+    parser.add_argument("--samples", type=int, default=3000, help="per call")
+    add_policy_arguments(parser)
+    parser.add_argument("--write", action="store_true",
+                        help=f"also write {DOCS}/bus_io[-rt[-idle-poll]].md")
+    args = parser.parse_args()
+    flags = policy_flags(parser, args)
+    policy, poller = apply_policy(args.rt, args.idle_poll)
+    if poller is not None:
+        poller.start()
+    port = free_port()
+    node = NodeBus(HostLocalMulticastBus(port=port), "bench-controller")
+    peer = NodeBus(HostLocalMulticastBus(port=port), "bench-plant")
+    answer = [_frame(name) for name in ANSWER]
+    own = [_frame(name) for name in OWN]
+
+    def queue_answer() -> None:
+        for msg in own:
+            node.send(msg)
+        for msg in answer:
+            peer.send(msg)
+        time.sleep(0.0002)  # delivered: loopback multicast is synchronous, but be sure
+        peer.recv_all(0.0)
+
+    def check(frames: list[can.Message]) -> None:
+        if len(frames) != len(ANSWER):
+            raise SystemExit(f"bus_io: expected {len(ANSWER)} frames, got {len(frames)}")
+
+    calls: dict[str, tuple[Callable[[], object], Callable[[], None]]] = {
+        "send one frame (`NodeBus.send`)": (lambda: node.send(own[0]),
+                                            lambda: (node.recv_all(0.0), peer.recv_all(0.0))),
+        "read the answer, batch (`NodeBus.recv_all`)": (lambda: check(node.recv_all(0.0)),
+                                                        queue_answer),
+        "read the answer, python-can `recv` per frame": (
+            lambda: check([m for m in _per_frame(node.bus) if m.channel != node.tag]),
+            queue_answer),
+    }
+    lines = ["| call | p50 [µs] | p99 [µs] |", "|---|---|---|"]
+    try:
+        for name, (work, before) in calls.items():
+            durations = measure(work, before, args.samples, DeadlineClock(1.0 / args.rate))
+            p50, p99 = np.percentile(durations, [50, 99])
+            lines.append(f"| {name} | {p50:.1f} | {p99:.1f} |")
+    finally:
+        node.shutdown()
+        peer.shutdown()
+    command = shlex.join(["python", "-m", "benchmarks.bus_io", *sys.argv[1:]])
+    text = (f"Bus calls right after a wake-up at {args.rate:.0f} Hz on host-local udp_multicast, "
+            f"{args.samples} samples each, {platform.machine()} "
+            f"{platform.python_implementation()} {platform.python_version()}, python-can "
+            f"{can.__version__}, {policy}, `{command}`.\n\n" + "\n".join(lines) + "\n")
+    name = "-".join(["bus_io", *(flag[2:] for flag in flags)])
+    publish(text, DOCS / f"{name}.md", args.write)
+
+
+if __name__ == "__main__":
+    main()
