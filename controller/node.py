@@ -240,8 +240,8 @@ class ControllerNode:
             "scene": ch("/scene/reference_path", "foxglove.SceneUpdate"),
         }
         #: a cycle's rows go in one call: the row group of each (with internals, with the gyro
-        #: update, the number of innovations, with the Foxglove poses, with the estimated pose
-        #: among them) that occurred
+        #: update, the number of innovations, with the estimated Foxglove pose, with the
+        #: reference's) that occurred
         self._cycle_rows: dict[tuple[bool, bool, int, bool, bool], int] = {}
 
     # -- time --------------------------------------------------------------------------
@@ -629,21 +629,25 @@ class ControllerNode:
         gyro = bool(innovations) and innovations[0].sensor == "gyro"
         for inn in innovations:
             values += (k, t, *inn.innovation, *inn.S, inn.nis, inn.accepted)
-        fox = k % FOXGLOVE_EVERY == 0
-        if fox:  # the Foxglove poses, decimated
-            if est.valid:
-                pose = planar_pose_values(ns, est.x, est.y, est.theta)
-                values += pose + pose  # /pose/estimate, /tf
+        # the Foxglove poses, decimated; the estimate's and the reference's in different
+        # cycles, half a decimation period apart, so that no cycle logs both
+        phase = k % FOXGLOVE_EVERY
+        estimated = phase == 0 and est.valid
+        if estimated:
+            pose = planar_pose_values(ns, est.x, est.y, est.theta)
+            values += pose + pose  # /pose/estimate, /tf
+        referenced = phase == FOXGLOVE_EVERY // 2
+        if referenced:
             values += planar_pose_values(ns, ref.x_m, ref.y_m, ref.theta)
-        key = (internal, gyro, len(innovations), fox, fox and est.valid)
+        key = (internal, gyro, len(innovations), estimated, referenced)
         group = self._cycle_rows.get(key)
         if group is None:
             names = ["cycle", "reference", "state", "command"]
             names += ["internal_row"] if internal else []
             names += ["innovation"] if gyro else []
             names += ["pose_innovation"] * (len(innovations) - gyro)
-            names += ["pose_est", "tf"] if key[4] else []
-            names += ["pose_ref"] if fox else []
+            names += ["pose_est", "tf"] if estimated else []
+            names += ["pose_ref"] if referenced else []
             group = self._cycle_rows[key] = self.log.row_group([ch[name] for name in names])
         self.log.write_rows(group, ns, values)
 
