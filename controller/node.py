@@ -4,13 +4,14 @@ The wheel drives are a :class:`drivers.motor.MotorDriver` back-end (``--drives``
 synchronous drives (``native``) each cycle k is (DESIGN.md, "Two clocks"):
 
 1. wait for slot k's absolute deadline (real time) — or not at all (lock-step);
-2. send SYNC k; the plant samples its sensors on it;
+2. send SYNC k (the frame made in the slack of cycle k - 1); the plant samples its sensors
+   on it;
 3. collect the sensor frames of seq k (encoders, gyro; pose fixes whenever they come);
 4. EKF step (odometry and gyro), reference at t = k * period (sampled in the slack of
    cycle k - 1), tracking law;
 5. send the torques for seq k; then apply the delayed pose fixes that came in (the
-   EKF re-propagates them from their sample time), sample the next cycle's reference, log
-   the cycle and do housekeeping in the slack.
+   EKF re-propagates them from their sample time), make the next cycle's reference and
+   SYNC frame, log the cycle and do housekeeping in the slack.
 
 With asynchronous drives (``odrive``: the drives stream their encoder estimates on their own
 clock, there is no SYNC and no other sensor) steps 2–3 become: drain the bus and take the
@@ -254,9 +255,16 @@ class ControllerNode:
 
     # -- frames ------------------------------------------------------------------------
 
-    def _send(self, name: str, values: dict[str, float | int]) -> None:
-        self.bus.send(can.Message(arbitration_id=protocol.FRAME_BY_NAME[name].frame_id,
-                                  data=protocol.encode(name, values), is_extended_id=False))
+    @staticmethod
+    def _frame(name: str, values: dict[str, float | int]) -> can.Message:
+        return can.Message(arbitration_id=protocol.FRAME_BY_NAME[name].frame_id,
+                           data=protocol.encode(name, values), is_extended_id=False)
+
+    def _ahead(self, k: int) -> tuple[Reference, can.Message | None]:
+        """Cycle ``k``'s reference and SYNC frame (synchronous drives), made in the slack of
+        the cycle before."""
+        sync = self._frame("SYNC", {"seq": k & 0xFFFF}) if self.synchronous else None
+        return self.trajectory.sample(k * self.period_s), sync
 
     def _receive(self, timeout: float) -> None:
         for msg in self.bus.recv_all(timeout):
@@ -393,20 +401,19 @@ class ControllerNode:
         gc_disabled = not gc.isenabled()
         hb_every = max(1, int(round(HEARTBEAT_S / self.period_s)))
         next_heartbeat = 0
-        # (cycle, its reference), sampled in the slack of the cycle before
-        ref_ahead: tuple[int, Reference] | None = None
+        ref, sync = self._ahead(0)
         while k < self.cycles:
             self.seq = k
             self.drives.begin_cycle(k)
             deadline = self.clock.deadline(k)
             wake = time.perf_counter() if self.lockstep else self.clock.wait_until(deadline)
             t_sync = time.perf_counter()
-            if self.synchronous:
-                self._send("SYNC", {"seq": k & 0xFFFF})
+            if sync is not None:
+                self.bus.send(sync)
                 if k >= next_heartbeat:
-                    self._send("HEARTBEAT_CONTROLLER", {
+                    self.bus.send(self._frame("HEARTBEAT_CONTROLLER", {
                         "state": int(NodeState.ARMED if self.armed else NodeState.DISARMED),
-                        "error": 0, "counter": (k // hb_every) & 0xFF})
+                        "error": 0, "counter": (k // hb_every) & 0xFF}))
                     next_heartbeat = k - k % hb_every + hb_every
             if self.stats.first_sync_wall is None:
                 self.stats.first_sync_wall = time.time()
@@ -423,8 +430,6 @@ class ControllerNode:
                 est = self.estimator.step(k, angles, None, self.fixes)
                 self.fixes = []
             t = k * self.period_s
-            ref = ref_ahead[1] if ref_ahead is not None and ref_ahead[0] == k else \
-                self.trajectory.sample(t)
             cmd = self._command(wheels, angles, est, ref)
             sent = self.drives.command(cmd.tau1, cmd.tau2)
             t_done = time.perf_counter()
@@ -458,9 +463,9 @@ class ControllerNode:
                 err = math.hypot(est.x - ref.x_m, est.y - ref.y_m) if est.valid else float("nan")
                 self.progress(t, self.cycles * self.period_s, err, self.stats.deadline_misses)
                 next_progress = t_done + 0.5
-            # slack: the next cycle's reference (off its SYNC-to-torque path), logging and
-            # housekeeping, never past the next deadline's spin window
-            ref_ahead = (nxt, self.trajectory.sample(nxt * self.period_s))
+            # slack: the next cycle's reference and SYNC frame (off its SYNC-to-torque
+            # path), logging and housekeeping, never past the next deadline's spin window
+            ref, sync = self._ahead(nxt)
             budget = (self.clock.deadline(nxt) - self.clock.spin_s - 100e-6
                       - time.perf_counter())
             if self.lockstep:
