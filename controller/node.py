@@ -604,7 +604,8 @@ class ControllerNode:
         ch = self._ch
         if self.lockstep:  # no wall clock in a lock-step log: it must be reproducible
             period = lateness = compute = sensor_wait = latency = 0.0
-        values: tuple[Any, ...] = (
+        # a list: the rows' values are appended in place, not copied into a new tuple each
+        values: list[Any] = [
             # /control/cycle
             k, t, period * 1e6, lateness * 1e6, compute * 1e6, sensor_wait * 1e6,
             latency * 1e6, missed > 0, missed, cmd.tau1, cmd.tau2,
@@ -615,7 +616,7 @@ class ControllerNode:
             k, t, est.x, est.y, est.theta, *est.P, est.v, est.omega, est.gyro_bias, est.valid,
             est.predict_only,
             # /control/command
-            k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated)
+            k, t, cmd.tau1, cmd.tau2, sent[0], sent[1], cmd.saturated]
         diagnostics = cmd.diagnostics
         internal = False
         if diagnostics:

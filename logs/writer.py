@@ -493,7 +493,7 @@ class LogWriter:
         self._row_groups[row_id] = self.row_group([row_id])
         return row_id
 
-    def write_row(self, row_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+    def write_row(self, row_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
         """Queue one message of a row layout at ``log_time_ns`` [ns]: ``values`` in the
         order of its fields (see :meth:`row_channel`).
 
@@ -541,7 +541,7 @@ class LogWriter:
                            struct.pack(f"<{len(members)}I", *members))
         return group_id
 
-    def write_rows(self, group_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+    def write_rows(self, group_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
         """Queue one message on each channel of a row group, in its order, at ``log_time_ns``
         [ns]: ``values`` holds the rows' values one after the other (see :meth:`write_row`).
 
@@ -676,7 +676,7 @@ class LogWriter:
     ) -> None:
         self.close()
 
-    def _queue_rows(self, group_id: int, log_time_ns: int, values: tuple[Any, ...]) -> None:
+    def _queue_rows(self, group_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
         """Pack and queue the values of a row group's messages (nothing if they do not fit)."""
         record, size, members = self._groups[group_id]
         try:
