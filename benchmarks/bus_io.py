@@ -93,13 +93,16 @@ def main() -> None:
         time.sleep(0.0002)  # delivered: loopback multicast is synchronous, but be sure
         peer.recv_all(0.0)
 
+    def drain() -> None:
+        node.recv_all(0.0)
+        peer.recv_all(0.0)
+
     def check(frames: list[can.Message]) -> None:
         if len(frames) != len(ANSWER):
             raise SystemExit(f"bus_io: expected {len(ANSWER)} frames, got {len(frames)}")
 
     calls: dict[str, tuple[Callable[[], object], Callable[[], None]]] = {
-        "send one frame (`NodeBus.send`)": (lambda: node.send(own[0]),
-                                            lambda: (node.recv_all(0.0), peer.recv_all(0.0))),
+        "send one frame (`NodeBus.send`)": (lambda: node.send(own[0]), drain),
         "read the answer, batch (`NodeBus.recv_all`)": (lambda: check(node.recv_all(0.0)),
                                                         queue_answer),
         "read the answer, python-can `recv` per frame": (
