@@ -2,11 +2,9 @@
 
 The controller's side of a cycle on udp_multicast, through the rig's :class:`NodeBus`: send
 one frame; and read a cycle's answer (the plant's three frames, with the node's own two
-torque echoes queued before them), once with the bus's batch read (one pass over the
-socket, what :meth:`NodeBus.recv_all` does) and once with python-can's ``recv`` per frame
-(what a plain python-can bus offers). "After a wake" is on the controller's schedule:
-:class:`DeadlineClock` sleeps, spins the last stretch, and the call starts at the deadline;
-the answer is sent in the sleep before.
+torque echoes queued before them) with :meth:`NodeBus.recv_all`. "After a wake" is on the
+controller's schedule: :class:`DeadlineClock` sleeps, spins the last stretch, and the call
+starts at the deadline; the answer is sent in the sleep before.
 
     python -m benchmarks.bus_io [--rate 1000] [--samples 3000] [--rt [--idle-poll]] [--write]
 """
@@ -39,14 +37,6 @@ def _frame(name: str) -> can.Message:
     frame = protocol.FRAME_BY_NAME[name]
     return can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
                        data=bytes(frame.length))
-
-
-def _per_frame(bus: can.BusABC) -> list[can.Message]:
-    """Drain ``bus`` with python-can's ``recv``, one call a frame."""
-    frames = []
-    while (msg := bus.recv(0.0)) is not None:
-        frames.append(msg)
-    return frames
 
 
 def measure(work: Callable[[], object], before: Callable[[], None], samples: int,
@@ -103,11 +93,8 @@ def main() -> None:
 
     calls: dict[str, tuple[Callable[[], object], Callable[[], None]]] = {
         "send one frame (`NodeBus.send`)": (lambda: node.send(own[0]), drain),
-        "read the answer, batch (`NodeBus.recv_all`)": (lambda: check(node.recv_all(0.0)),
-                                                        queue_answer),
-        "read the answer, python-can `recv` per frame": (
-            lambda: check([m for m in _per_frame(node.bus) if m.channel != node.tag]),
-            queue_answer),
+        "read the answer: 3 frames, 2 own echoes (`NodeBus.recv_all`)": (
+            lambda: check(node.recv_all(0.0)), queue_answer),
     }
     lines = ["| call | p50 [µs] | p99 [µs] |", "|---|---|---|"]
     try:

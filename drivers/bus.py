@@ -259,8 +259,9 @@ class HostLocalMulticastBus(UdpMulticastBus):
         """Wait up to ``timeout`` seconds (None: for ever) for a frame, then return it and
         every other frame queued, in order (possibly none).
 
-        One pass over the socket for all of them, instead of a :meth:`recv` each
-        (``benchmarks.bus_io``); the bus's ``can_filters`` apply as in :meth:`recv`.
+        One pass over the socket for all of them, instead of a :meth:`recv` each (its cost:
+        ``benchmarks.bus_io``; its effect on the rig: README, "Timing"); the bus's
+        ``can_filters`` apply as in :meth:`recv`.
         """
         frames = self._unread
         self._unread = []
