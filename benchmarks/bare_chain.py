@@ -22,10 +22,9 @@ import subprocess
 import sys
 import time
 
-import can
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, free_port, policy_flags
+from benchmarks.common import add_policy_arguments, free_port, policy_flags, zero_frame
 from controller.timing import DeadlineClock
 from drivers import protocol
 from drivers.bus import HostLocalMulticastBus, NodeBus
@@ -37,19 +36,12 @@ ANSWER = ("IMU", "ENCODER_L", "ENCODER_R")
 REPLY = ("TORQUE_L", "TORQUE_R")
 
 
-def _frame(name: str) -> can.Message:
-    """A frame of the native protocol with zero values (sizes as on the rig)."""
-    frame = protocol.FRAME_BY_NAME[name]
-    return can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
-                       data=bytes(frame.length))
-
-
 def serve(port: int, rate_hz: float, policy: list[str]) -> None:
     """The plant's side: answer each SYNC, until the controller's ``NMT`` frame."""
     _, poller = apply_policy("--rt" in policy, "--idle-poll" in policy, cpu=0)
     bus = NodeBus(HostLocalMulticastBus(port=port), "bare-plant")
     sync, stop = (protocol.FRAME_BY_NAME[name].frame_id for name in ("SYNC", "NMT"))
-    answer = [_frame(name) for name in ANSWER]
+    answer = [zero_frame(name) for name in ANSWER]
     period = 1.0 / rate_hz
     prepare = min(PREPARE_S, PREPARE_FRACTION * period)
     poll_from = 0.0  # perf_counter time from which to poll: the next SYNC is near
@@ -82,7 +74,7 @@ def measure_chain(rate_hz: float, duration_s: float, policy: list[str]
     plant.stdout.readline()  # "ready"
     _, poller = apply_policy("--rt" in policy, "--idle-poll" in policy)
     bus = NodeBus(HostLocalMulticastBus(port=port), "bare-controller")
-    sync, reply = _frame("SYNC"), [_frame(name) for name in REPLY]
+    sync, reply = zero_frame("SYNC"), [zero_frame(name) for name in REPLY]
     answer_ids = {protocol.FRAME_BY_NAME[name].frame_id for name in ANSWER}
     clock = DeadlineClock(1.0 / rate_hz)
     n = int(duration_s * rate_hz)
@@ -106,7 +98,7 @@ def measure_chain(rate_hz: float, duration_s: float, policy: list[str]
             nxt = clock.next_slot(k, time.perf_counter())
             misses += nxt - k - 1
             k = nxt
-        bus.send(_frame("NMT"))
+        bus.send(zero_frame("NMT"))
     finally:
         bus.shutdown()
         plant.wait(timeout=10)

@@ -21,39 +21,22 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, free_port, policy_flags, publish
+from benchmarks.common import (
+    add_policy_arguments,
+    free_port,
+    measure,
+    policy_flags,
+    publish,
+    zero_frame,
+)
 from benchmarks.wake_cost import DOCS
 from controller.timing import DeadlineClock
-from drivers import protocol
 from drivers.bus import HostLocalMulticastBus, NodeBus
 from drivers.realtime import apply_policy
 
 #: the plant's answer to a SYNC, and the controller's frames whose echoes precede it
 ANSWER = ("IMU", "ENCODER_L", "ENCODER_R")
 OWN = ("TORQUE_L", "TORQUE_R")
-
-
-def _frame(name: str) -> can.Message:
-    frame = protocol.FRAME_BY_NAME[name]
-    return can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
-                       data=bytes(frame.length))
-
-
-def measure(work: Callable[[], object], before: Callable[[], None], samples: int,
-            clock: DeadlineClock) -> np.ndarray:
-    """Return ``samples`` durations [µs] of ``work``, each started at a deadline of
-    ``clock``; ``before`` runs ahead of the wait."""
-    out = np.empty(samples)
-    k = 0
-    clock.start(time.perf_counter() + 0.01)
-    for i in range(samples):
-        before()
-        clock.wait_until(clock.deadline(k))
-        k = clock.next_slot(k, time.perf_counter())
-        start = time.perf_counter()
-        work()
-        out[i] = (time.perf_counter() - start) * 1e6
-    return out
 
 
 def main() -> None:
@@ -72,8 +55,8 @@ def main() -> None:
     port = free_port()
     node = NodeBus(HostLocalMulticastBus(port=port), "bench-controller")
     peer = NodeBus(HostLocalMulticastBus(port=port), "bench-plant")
-    answer = [_frame(name) for name in ANSWER]
-    own = [_frame(name) for name in OWN]
+    answer = [zero_frame(name) for name in ANSWER]
+    own = [zero_frame(name) for name in OWN]
 
     def queue_answer() -> None:
         for msg in own:
@@ -99,7 +82,7 @@ def main() -> None:
     lines = ["| call | p50 [µs] | p99 [µs] |", "|---|---|---|"]
     try:
         for name, (work, before) in calls.items():
-            durations = measure(work, before, args.samples, DeadlineClock(1.0 / args.rate))
+            durations = measure(work, args.samples, DeadlineClock(1.0 / args.rate), before)
             p50, p99 = np.percentile(durations, [50, 99])
             lines.append(f"| {name} | {p50:.1f} | {p99:.1f} |")
     finally:

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import argparse
 import socket
+import time
+from collections.abc import Callable
 from pathlib import Path
+
+import can
+import numpy as np
+
+from controller.timing import DeadlineClock
+from drivers import protocol
 
 #: the rig's real-time policy flags, as the benchmarks pass them on and name their tables
 POLICY_FLAGS = ("--rt", "--idle-poll")
@@ -38,3 +46,31 @@ def policy_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> l
     if args.idle_poll and not args.rt:
         parser.error("--idle-poll needs --rt")
     return [flag for flag, on in zip(POLICY_FLAGS, (args.rt, args.idle_poll)) if on]
+
+
+def zero_frame(name: str) -> can.Message:
+    """A frame of the native protocol with all data bytes zero (sizes as on the rig)."""
+    frame = protocol.FRAME_BY_NAME[name]
+    return can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
+                       data=bytes(frame.length))
+
+
+def measure(work: Callable[[], object], samples: int, clock: DeadlineClock | None,
+            before: Callable[[], object] | None = None) -> np.ndarray:
+    """Return ``samples`` durations [µs] of ``work``: each started at a deadline of
+    ``clock`` (the controller's sleep-then-spin wake-up), ``before`` run ahead of each wait;
+    or back to back when ``clock`` is None."""
+    out = np.empty(samples)
+    k = 0
+    if clock is not None:
+        clock.start(time.perf_counter() + 0.01)
+    for i in range(samples):
+        if before is not None:
+            before()
+        if clock is not None:
+            clock.wait_until(clock.deadline(k))
+            k = clock.next_slot(k, time.perf_counter())
+        start = time.perf_counter()
+        work()
+        out[i] = (time.perf_counter() - start) * 1e6
+    return out

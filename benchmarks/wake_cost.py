@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, policy_flags, publish
+from benchmarks.common import add_policy_arguments, measure, policy_flags, publish
 from controller.timing import DeadlineClock
 from drivers.realtime import apply_policy
 
@@ -51,24 +51,6 @@ def pieces(sock: socket.socket, address: tuple[str, int]) -> dict[str, Callable[
         f"struct pack of {ROW_VALUES} doubles": lambda: row.pack(*values),
         "UDP sendto, 40 bytes, this host": lambda: sock.sendto(datagram, address),
     }
-
-
-def measure(work: Callable[[], object], samples: int, clock: DeadlineClock | None
-            ) -> np.ndarray:
-    """Return ``samples`` durations [µs] of ``work``: after each wake of ``clock``, or
-    back to back when ``clock`` is None."""
-    out = np.empty(samples)
-    k = 0
-    if clock is not None:
-        clock.start(time.perf_counter() + 0.01)
-    for i in range(samples):
-        if clock is not None:
-            clock.wait_until(clock.deadline(k))
-            k = clock.next_slot(k, time.perf_counter())
-        start = time.perf_counter()
-        work()
-        out[i] = (time.perf_counter() - start) * 1e6
-    return out
 
 
 def main() -> None:
