@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, policy_flags
+from benchmarks.common import add_policy_arguments, start_policy
 from controller.timing import DeadlineClock
-from drivers.realtime import HostCpuWindow, apply_policy
+from drivers.realtime import HostCpuWindow
 
 
 def measure_floor(rate_hz: float, duration_s: float) -> dict[str, float | None]:
@@ -55,10 +55,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0)
     add_policy_arguments(parser)
     args = parser.parse_args()
-    policy_flags(parser, args)  # refuses --idle-poll without --rt
-    _, poller = apply_policy(args.rt, args.idle_poll)
-    if poller is not None:
-        poller.start()
+    start_policy(parser, args)
     print(json.dumps(measure_floor(args.rate, args.duration)))
 
 

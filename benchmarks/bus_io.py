@@ -25,14 +25,13 @@ from benchmarks.common import (
     add_policy_arguments,
     free_port,
     measure,
-    policy_flags,
     publish,
+    start_policy,
     zero_frame,
 )
 from benchmarks.wake_cost import DOCS
 from controller.timing import DeadlineClock
 from drivers.bus import HostLocalMulticastBus, NodeBus
-from drivers.realtime import apply_policy
 
 #: the plant's answer to a SYNC, and the controller's frames whose echoes precede it
 ANSWER = ("IMU", "ENCODER_L", "ENCODER_R")
@@ -48,10 +47,7 @@ def main() -> None:
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/bus_io[-rt[-idle-poll]].md")
     args = parser.parse_args()
-    flags = policy_flags(parser, args)
-    policy, poller = apply_policy(args.rt, args.idle_poll)
-    if poller is not None:
-        poller.start()
+    flags, policy = start_policy(parser, args)
     port = free_port()
     node = NodeBus(HostLocalMulticastBus(port=port), "bench-controller")
     peer = NodeBus(HostLocalMulticastBus(port=port), "bench-plant")

@@ -13,6 +13,7 @@ import numpy as np
 
 from controller.timing import DeadlineClock
 from drivers import protocol
+from drivers.realtime import apply_policy
 
 #: the rig's real-time policy flags, as the benchmarks pass them on and name their tables
 POLICY_FLAGS = ("--rt", "--idle-poll")
@@ -46,6 +47,17 @@ def policy_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> l
     if args.idle_poll and not args.rt:
         parser.error("--idle-poll needs --rt")
     return [flag for flag, on in zip(POLICY_FLAGS, (args.rt, args.idle_poll)) if on]
+
+
+def start_policy(parser: argparse.ArgumentParser, args: argparse.Namespace
+                 ) -> tuple[list[str], str]:
+    """Apply the policy flags in ``args`` to this process now, idle poller started; return
+    the flags given (:func:`policy_flags`) and what was granted, in words."""
+    flags = policy_flags(parser, args)
+    granted, poller = apply_policy(args.rt, args.idle_poll)
+    if poller is not None:
+        poller.start()
+    return flags, granted
 
 
 def zero_frame(name: str) -> can.Message:

@@ -26,9 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, measure, policy_flags, publish
+from benchmarks.common import add_policy_arguments, measure, publish, start_policy
 from controller.timing import DeadlineClock
-from drivers.realtime import apply_policy
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
 #: values in the controller's row group of a plain cycle (cycle, reference, state, command,
@@ -62,10 +61,7 @@ def main() -> None:
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/wake_cost[-rt[-idle-poll]].md")
     args = parser.parse_args()
-    flags = policy_flags(parser, args)
-    policy, poller = apply_policy(args.rt, args.idle_poll)
-    if poller is not None:
-        poller.start()
+    flags, policy = start_policy(parser, args)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sink.bind(("127.0.0.1", 0))

@@ -255,15 +255,10 @@ class ControllerNode:
 
     # -- frames ------------------------------------------------------------------------
 
-    @staticmethod
-    def _frame(name: str, values: dict[str, float | int]) -> can.Message:
-        return can.Message(arbitration_id=protocol.FRAME_BY_NAME[name].frame_id,
-                           data=protocol.encode(name, values), is_extended_id=False)
-
     def _ahead(self, k: int) -> tuple[Reference, can.Message | None]:
         """Cycle ``k``'s reference and SYNC frame (synchronous drives), made in the slack of
         the cycle before."""
-        sync = self._frame("SYNC", {"seq": k & 0xFFFF}) if self.synchronous else None
+        sync = protocol.make_message("SYNC", {"seq": k & 0xFFFF}) if self.synchronous else None
         return self.trajectory.sample(k * self.period_s), sync
 
     def _receive(self, timeout: float) -> None:
@@ -411,7 +406,7 @@ class ControllerNode:
             if sync is not None:
                 self.bus.send(sync)
                 if k >= next_heartbeat:
-                    self.bus.send(self._frame("HEARTBEAT_CONTROLLER", {
+                    self.bus.send(protocol.make_message("HEARTBEAT_CONTROLLER", {
                         "state": int(NodeState.ARMED if self.armed else NodeState.DISARMED),
                         "error": 0, "counter": (k // hb_every) & 0xFF}))
                     next_heartbeat = k - k % hb_every + hb_every
