@@ -62,6 +62,10 @@ UNMODELLED_VARIANCE_PER_S = 1.0e-8
 #: Consecutive gated-out pose fixes after which the next fix resets the pose, provided that
 #: these fixes agree with each other (a robot moved by hand, not a multipath burst).
 POSE_RESET_AFTER = 5
+#: Wheel angular acceleration [rad/s², 1 sigma] assumed while a wheel frame is missing: the
+#: estimate of such a cycle is dead-reckoned at the last interval's wheel rates (about the
+#: bound that the drives' 5 N m gives the nominal robot; docs/estimator.md, "Missing frames").
+GAP_WHEEL_ACCEL_STD = 50.0
 #: Variance of omega [(rad/s)²] before the first odometry interval (any large value).
 _OMEGA_INITIAL_VARIANCE = 1.0
 
@@ -394,6 +398,7 @@ class PoseEKF:
         self._k = nominal.r / (2.0 * nominal.b)  # yaw per differential wheel angle [1]
         # rounding of one reading to counts: uniform, variance q²/12 per wheel [rad²]
         var_count = encoder.rad_per_count**2 / 12.0
+        self._var_count = q_scale * var_count
         # omega = heading increment / dt; the increment is the difference of two readings of
         # k (phi2 - phi1): variance 2 * k² * 2 var_count, divided by dt² at each interval
         self._var_rounding_dth = q_scale * 4.0 * self._k**2 * var_count
@@ -436,7 +441,8 @@ class PoseEKF:
         self._agree_information = np.linalg.inv(2.0 * self._R_pose)
         self._v = 0.0
         self._predict_only = True  # of the last step
-        self._wheel_speeds = (0.0, 0.0)  # |wheel rates| of the last interval [rad/s]
+        self._wheel_rates = (0.0, 0.0)  # wheel rates of the last interval [rad/s]
+        self._wheel_rate_var = 0.0  # variance of each of those rates (rounding) [(rad/s)²]
 
     def __repr__(self) -> str:
         x = self._history[-1].x if self._history else None
@@ -513,7 +519,8 @@ class PoseEKF:
         if dphi is not None:
             self._v = self._r * 0.5 * (dphi[0] + dphi[1]) / dt
             cycle.U = self._interval_variances(dt)
-            self._wheel_speeds = (abs(dphi[0]) / dt, abs(dphi[1]) / dt)
+            self._wheel_rates = (dphi[0] / dt, dphi[1] / dt)
+            self._wheel_rate_var = 2.0 * self._var_count / (dt * dt)
         gyro_z = self._gyro_measurement(seq, gyro_rate, interval_cycles == 1)
         self._predict_only = wheel_angles is None or gyro_rate is None or gyro_z is None
 
@@ -601,8 +608,8 @@ class PoseEKF:
         rounding in ``omega`` [(rad/s)²] (difference of two readings, over ``dt``).
         """
         base = self._unmodelled * dt
-        w1, w2 = self._wheel_speeds
-        return (base + self._slip * w1 * dt, base + self._slip * w2 * dt,
+        w1, w2 = self._wheel_rates
+        return (base + self._slip * abs(w1) * dt, base + self._slip * abs(w2) * dt,
                 self._var_rounding_dth / (dt * dt))
 
     def _gyro_measurement(
@@ -885,7 +892,11 @@ class PoseEKF:
     # -- output -----------------------------------------------------------------------------
 
     def _estimate(self, innovations: tuple[Innovation, ...]) -> Estimate:
-        """Return the :class:`Estimate` of the current cycle (the last ring-buffer entry)."""
+        """Return the :class:`Estimate` of the current cycle (the last ring-buffer entry).
+
+        When the last wheel reading is older than the cycle, the stored state is the one at
+        that reading; the estimate is then dead-reckoned over the gap (:meth:`_bridge`).
+        """
         last = self._history[-1]
         seq, predict_only = last.seq, self._predict_only
         if last.x is None or last.P is None:
@@ -893,5 +904,19 @@ class PoseEKF:
                             predict_only, innovations)
         x, y, theta, omega, bias = last.x
         P = last.P
+        if self._last_wheel is not None and self._last_wheel_seq < seq:
+            (x, y, theta, _, _), P = self._bridge(last.x, P, (seq - self._last_wheel_seq)
+                                                  * self.period_s)
         return Estimate(seq, x, y, theta, P[0:3] + P[5:8] + P[10:13], self._v, omega, bias,
                         True, predict_only, innovations)
+
+    def _bridge(self, x: tuple[float, ...], P: tuple[float, ...], gap_s: float
+                ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Dead-reckon ``(x, P)`` over ``gap_s`` [s] without wheel frames: the wheels keep
+        the last interval's rates, whose rounding error and a wheel acceleration of
+        :data:`GAP_WHEEL_ACCEL_STD` over the gap widen P. The filter's own state is not
+        changed: the next wheel frame's increment covers the gap."""
+        w1, w2 = self._wheel_rates
+        var = (self._wheel_rate_var + (0.5 * GAP_WHEEL_ACCEL_STD * gap_s) ** 2) * gap_s**2
+        U1, U2, U3 = self._interval_variances(gap_s)
+        return self._predict(x, P, gap_s, (w1 * gap_s, w2 * gap_s), (U1 + var, U2 + var, U3))

@@ -8,7 +8,9 @@ synchronous drives (``native``) each cycle k is (DESIGN.md, "Two clocks"):
    on it;
 3. collect the sensor frames of seq k (encoders, gyro; pose fixes whenever they come);
 4. EKF step (odometry and gyro), reference at t = k * period (sampled in the slack of
-   cycle k - 1), tracking law;
+   cycle k - 1), tracking law; a wheel sample missing from the cycle is bridged by that
+   wheel's last one, dead-reckoned (angle + rate × gap), for up to :data:`HOLD_S`, and the
+   EKF dead-reckons its estimate over the same gap;
 5. send the torques for seq k; then apply the delayed pose fixes that came in (the
    EKF re-propagates them from their sample time), make the next cycle's reference and
    SYNC frame, log the cycle and do housekeeping in the slack.
@@ -67,6 +69,10 @@ HEARTBEAT_S = 0.1
 #: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
 #: (a fix 30 ms old replays 30 cycles, ~0.2-0.5 ms: alone it made the cycle overrun)
 FIX_BUDGET_S = 50e-6
+#: synchronous drives: a wheel sample missing from its cycle is replaced by that wheel's last
+#: one, dead-reckoned at its rate, for up to this long; after that the cycle commands zero
+#: torque until the frames return (the sensor watchdog ends the run at sensor_timeout_s) [s]
+HOLD_S = 0.01
 #: Foxglove pose/tf messages are written every this many cycles (the per-cycle topics have all)
 FOXGLOVE_EVERY = 10
 #: the loop's logging CPU time is measured on every this many cycles (prime to the periods
@@ -203,6 +209,8 @@ class ControllerNode:
         self.running = False
         self.estop_seen = False
         self._last_enc_seq = 0
+        #: synchronous drives: the last sample of each wheel (see HOLD_S)
+        self._held: tuple[WheelSample | None, WheelSample | None] = (None, None)
         self._last_cmd = (0.0, 0.0)
         #: the law's diagnostic names, in the order of /control/internal's rows
         self._diagnostic_names: tuple[str, ...] = ()
@@ -418,14 +426,16 @@ class ControllerNode:
                 angles = self._wheel_angles(wheels)
                 sensor_wait = t_sensors - t_sync
                 est = self.estimator.step(k, angles, self._gyro(sensors))
+                law_wheels, law_angles = self._bridged(k, wheels, angles)
             else:
                 sensors = CycleSensors()
                 wheels, angles, sensor_wait = self._latest_wheels()
                 t_sensors = time.perf_counter()
                 est = self.estimator.step(k, angles, None, self.fixes)
                 self.fixes = []
+                law_wheels, law_angles = wheels, angles
             t = k * self.period_s
-            cmd = self._command(wheels, angles, est, ref)
+            cmd = self._command(law_wheels, law_angles, est, ref)
             sent = self.drives.command(cmd.tau1, cmd.tau2)
             t_done = time.perf_counter()
             if self.fixes or self.estimator.catching_up:
@@ -521,6 +531,36 @@ class ControllerNode:
                   right.angle_rad + right.rate_rad_s * age_r)
         return wheels, angles, max(age_l, age_r)
 
+    def _bridged(self, k: int, wheels: tuple[WheelSample | None, WheelSample | None],
+                 angles: tuple[float, float] | None
+                 ) -> tuple[tuple[WheelSample | None, WheelSample | None],
+                            tuple[float, float] | None]:
+        """Synchronous drives: the samples and angles [rad] the law acts on in cycle ``k``.
+
+        A wheel whose sample is missing gets its last one, dead-reckoned to cycle ``k``
+        (angle + rate × gap), for up to :data:`HOLD_S`; the EKF bridges the same gap.
+        """
+        if angles is not None:
+            self._held = wheels
+            return wheels, angles
+        left, right = wheels
+        self._held = (left if left is not None else self._held[0],
+                      right if right is not None else self._held[1])
+        left, right = self._reckoned(k, self._held[0]), self._reckoned(k, self._held[1])
+        if left is None or right is None:
+            return (left, right), None
+        return (left, right), (left.angle_rad, right.angle_rad)
+
+    def _reckoned(self, k: int, last: WheelSample | None) -> WheelSample | None:
+        """``last`` dead-reckoned to cycle ``k``; None when missing or older than HOLD_S."""
+        if last is None or last.seq is None or last.seq == k:
+            return last
+        gap_s = (k - last.seq) * self.period_s
+        if gap_s > HOLD_S:
+            return None
+        return WheelSample(last.angle_rad + last.rate_rad_s * gap_s, last.rate_rad_s,
+                           last.stamp_s, last.seq)
+
     @staticmethod
     def _wheel_angles(wheels: tuple[WheelSample | None, WheelSample | None]
                       ) -> tuple[float, float] | None:
@@ -538,7 +578,8 @@ class ControllerNode:
                  angles: tuple[float, float] | None, est: Estimate, ref: Reference) -> Command:
         left, right = wheels
         if not est.valid or angles is None or left is None or right is None:
-            # no pose yet, or no wheels this cycle: hold zero torque (counted by the watchdog)
+            # no pose yet, or a wheel silent for longer than HOLD_S: zero torque (the missing
+            # cycles are counted, the sensor watchdog ends a long silence)
             self._last_cmd = (0.0, 0.0)
             return Command(tau1=0.0, tau2=0.0, saturated=False, phi1_c=ref.phi1_r,
                            theta_c=ref.theta, diagnostics={})

@@ -223,18 +223,23 @@ def _truth_midpoint(run: RunLogs, other: Table) -> tuple[np.ndarray, Table]:
     """The true axle-midpoint pose at the rows of ``other`` (a controller topic).
 
     Returns the indices of the rows of ``other`` that have a truth, and ``x``, ``y`` [m],
-    ``theta`` [rad] there: the truth row of the same ``seq`` (native drives), or the truth
-    interpolated linearly to the row's log time (asynchronous drives: no common ``seq``).
+    ``theta`` [rad] there: the truth interpolated linearly to the row's time. With native
+    drives that is its control time ``t`` (``seq`` × period) on the plant's clock: a truth
+    row is the state at ``t_plant``, which is later than its ``t`` when the plant answered
+    its SYNC late (a run of SYNCs queued behind a stalled plant all get the state at the
+    time it handled them). With asynchronous drives (no common ``seq``), the log time.
     """
     truth = run.table("plant", "/plant/truth")
     xm = 0.5 * (truth["x1"] + truth["x2"])
     ym = 0.5 * (truth["y1"] + truth["y2"])
     if run.synchronous:
-        _, i_truth, i_other = np.intersect1d(truth["seq"], other["seq"], return_indices=True)
-        return i_other, {"x": xm[i_truth], "y": ym[i_truth],
-                         "theta": truth["theta1"][i_truth]}
-    t_truth = truth["log_time_ns"].astype(float)
-    t_other = other["log_time_ns"].astype(float)
+        # plant time starts at the first SYNC it answered, on time by definition
+        offset = float(truth["t"][0] - truth["t_plant"][0]) if truth["t"].size else 0.0
+        t_truth = truth["t_plant"].astype(float) + offset
+        t_other = other["t"].astype(float)
+    else:
+        t_truth = truth["log_time_ns"].astype(float)
+        t_other = other["log_time_ns"].astype(float)
     order = np.argsort(t_truth, kind="stable")
     t_truth = t_truth[order]
     inside = (t_other >= t_truth[0]) & (t_other <= t_truth[-1]) if t_truth.size else \

@@ -528,6 +528,30 @@ def test_missing_wheel_frame_is_predict_only_and_loses_no_odometry() -> None:
             (reference[k].x, reference[k].y), abs=2e-4)
 
 
+def test_estimate_in_a_wheel_frame_gap_is_dead_reckoned_with_an_honest_covariance() -> None:
+    # gaps of 1 to 8 cycles without wheel frames, every 0.3 s; the NEES at each gap's last
+    # cycle, over 12 seeded runs: held at the last reading it would be about twice too large
+    values = []
+    for seed in range(12):
+        run = simulate(seed=200 + seed, duration_s=4.0,
+                       pose=PoseSensorSpec(dropout_prob=0.0, outlier_prob=0.0))
+        gappy = SimRun(run.truth, list(run.wheels), list(run.gyro), run.arrivals)
+        ends = []
+        for j, start in enumerate(range(1100, 3900, 300)):
+            length = 1 + j % 8
+            gappy.wheels[start:start + length] = [None] * length
+            ends.append(start + length - 1)
+        estimates = run_filter(gappy)
+        err = errors(run, estimates)
+        values += list(nees(err, estimates, ends))
+        for k in ends:
+            assert estimates[k].predict_only
+    mean = float(np.mean(values))
+    low, high = chi2.ppf([0.025, 0.975], 3 * len(values)) / len(values)
+    assert mean <= high
+    assert mean >= 0.5 * low  # not bought with a covariance blown up
+
+
 def test_skipped_cycles_use_the_elapsed_time() -> None:
     ekf = make_ekf()
     ekf.step(0, (0.0, 0.0), 0.0, [PoseFix(0.0, 0.0, 0.0, 1, 0)])

@@ -292,6 +292,13 @@ def test_five_percent_sensor_frame_loss_still_tracks(tmp_path: Path, baseline: P
     assert_completed(result, out)
     assert stats(out)["missing_sensor_cycles"] > 0.05 * CYCLES
     assert_tracks_like(out, baseline, 0.01)
+    # a missing encoder frame is bridged (the last sample dead-reckoned): no zero-torque
+    # glitch once the estimate is valid, and the EKF's covariance stays honest in the gaps
+    commands = read_topic_table(out / "controller.mcap", "/control/command")
+    state = read_topic_table(out / "controller.mcap", "/estimator/state")
+    live = commands["seq"] > state["seq"][np.argmax(state["valid"])]
+    assert np.all((commands["tau1_cmd"] != 0.0) | (commands["tau2_cmd"] != 0.0) | ~live)
+    assert summarize_run(out)["estimator"]["nees_mean"] < 2.0
 
 
 @pytest_slow

@@ -135,19 +135,24 @@ def test_summary_json_agrees_with_figures_recomputed_from_raw_messages(
     assert [(e["process"], e["message"]) for e in summary["faults"]["events"]] == events
 
 
-def _write_synthetic_run(folder: Path, cycles: int = 20, frames: bool = False) -> None:
-    """A tiny run folder: straight-line truth 1 cm off the reference, two faults, rejections."""
+def _write_synthetic_run(folder: Path, cycles: int = 20, frames: bool = False,
+                         stalled: range = range(0)) -> None:
+    """A tiny run folder: straight-line truth 1 cm off the reference, two faults, rejections.
+
+    The plant answers the SYNCs of ``stalled`` late, all at the time of the last one.
+    """
     folder.mkdir(parents=True)
     with LogWriter(folder / "plant.mcap") as plant:
         truth = plant.channel("/plant/truth")
         rejections = plant.channel("/bus/rejections")
         for k in range(cycles):
             t = 0.01 * k
+            x = 0.01 * stalled[-1] if k in stalled else t  # 1 m/s: the state at t_plant
             plant.write(truth, k * 10_000_000, {
-                "seq": k, "t": t, "x1": t, "y1": 0.51, "x2": t, "y2": -0.49, "x3": t + 0.25,
+                "seq": k, "t": t, "x1": x, "y1": 0.51, "x2": x, "y2": -0.49, "x3": x + 0.25,
                 "y3": 0.01, "theta1": 0.0, "theta2": 0.0, "theta3": 0.0, "phi1": 0.0,
                 "phi2": 0.0, "phi1_dot": 0.0, "theta_dot": 0.0, "tau1": 0.0, "tau2": 0.0,
-                "t_plant": t})
+                "t_plant": x})
         for count in (1, 2, 3):
             plant.write(rejections, count * 10_000_000, {
                 "t": 0.01 * count, "reason": "bad_dlc", "frame_id": 0x201, "count": count,
@@ -186,6 +191,15 @@ def test_summary_lists_warning_and_error_events_of_both_logs_and_rejected_frames
     assert json.loads(out)["tracking"]["rms_position_m"] == pytest.approx(0.01)
     status, out, _ = wmr_logs(capsys, "summary", tmp_path / "run")
     assert "1 warnings, 1 errors; rejected frames: plant bad_dlc 3" in out
+
+
+def test_late_plant_answers_are_compared_at_their_plant_time(tmp_path: Path) -> None:
+    # SYNCs 5..9 answered together at 90 ms: compared by seq, the truth would run up to
+    # 4 cm ahead of the reference; interpolated on the plant's clock it is 1 cm left of it
+    _write_synthetic_run(tmp_path / "run", stalled=range(5, 10))
+    tracking = summarize_run(tmp_path / "run", window_start_s=0.0)["tracking"]
+    assert tracking["cycles_joined"] == 20
+    assert tracking["max_position_m"] == pytest.approx(0.01, abs=1e-9)
 
 
 def test_asynchronous_drives_join_on_log_time_with_the_truth_interpolated(
