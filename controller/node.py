@@ -211,6 +211,7 @@ class ControllerNode:
         self._last_enc_seq = 0
         #: synchronous drives: the last sample of each wheel (see HOLD_S)
         self._held: tuple[WheelSample | None, WheelSample | None] = (None, None)
+        self._hold_cycles = max(1, round(HOLD_S / period_s))
         self._last_cmd = (0.0, 0.0)
         #: the law's diagnostic names, in the order of /control/internal's rows
         self._diagnostic_names: tuple[str, ...] = ()
@@ -555,9 +556,9 @@ class ControllerNode:
         """``last`` dead-reckoned to cycle ``k``; None when missing or older than HOLD_S."""
         if last is None or last.seq is None or last.seq == k:
             return last
-        gap_s = (k - last.seq) * self.period_s
-        if gap_s > HOLD_S:
+        if k - last.seq > self._hold_cycles:
             return None
+        gap_s = (k - last.seq) * self.period_s
         return WheelSample(last.angle_rad + last.rate_rad_s * gap_s, last.rate_rad_s,
                            last.stamp_s, last.seq)
 

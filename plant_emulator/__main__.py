@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         with log:
             node = PlantNode(plant, bus, log, period_s=options.period_s,
                              lockstep=options.lockstep,
-                             on_start=None if poller is None else poller.start)
+                             on_start=None if poller is None else poller.start,
+                             busy_wait=not options.rt)
             if options.log_frames:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)

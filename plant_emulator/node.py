@@ -14,6 +14,13 @@ even when it comes late. When another SYNC than the expected one comes (the cont
 skipped a slot), the answer is sampled anew from the last whole substep, and the prepared
 answer's pose fixes go with it. Plant time starts at the first SYNC and runs on the
 controller's schedule as the earliest SYNC arrivals show it (the first may come late).
+
+With ``busy_wait`` (the default scheduling: no ``--rt``) the plant polls between its poll
+windows too, for as long as SYNCs keep coming: on a virtual machine a process that sleeps
+wakes 1-3 ms late when its CPU has halted, and a plant that slept between SYNCs answered
+5-11 % of them after the controller's sensor window at 1 kHz (1 % when it polls). With
+``--rt`` it sleeps there: a SCHED_FIFO task that never sleeps would run into the kernel's
+real-time throttling, and ``--idle-poll`` keeps its CPU from halting instead.
 """
 
 from __future__ import annotations
@@ -44,6 +51,8 @@ PREPARE_FRACTION = 0.3
 #: most SYNC_POLL_FRACTION of the period (polling takes a core)
 SYNC_POLL_S = 500e-6
 SYNC_POLL_FRACTION = 0.25
+#: busy_wait: the plant polls between SYNCs until none has come for this long, then sleeps [s]
+BUSY_WAIT_IDLE_S = 0.05
 #: /pose/truth is written every this many cycles (Foxglove message; /plant/truth has all)
 POSE_EVERY = 10
 
@@ -54,10 +63,13 @@ class PlantNode:
     :param period_s: control period [s]
     :param lockstep: lock-step clock (see the module docstring)
     :param on_start: called at the first SYNC
+    :param busy_wait: real time: poll the bus between SYNCs instead of sleeping (see the
+        module docstring)
     """
 
     def __init__(self, plant: Plant, bus: NodeBus, log: LogWriter, *, period_s: float,
-                 lockstep: bool, on_start: Callable[[], None] | None = None) -> None:
+                 lockstep: bool, on_start: Callable[[], None] | None = None,
+                 busy_wait: bool = False) -> None:
         self.plant = plant
         self.on_start = on_start
         self.bus = bus
@@ -69,6 +81,8 @@ class PlantNode:
         #: it it polls for the SYNC [s]
         self.prepare_s = min(PREPARE_S, PREPARE_FRACTION * period_s)
         self.sync_poll_s = min(SYNC_POLL_S, SYNC_POLL_FRACTION * period_s)
+        self.busy_wait = busy_wait and not lockstep
+        self._last_sync_at = 0.0  # perf_counter time of the last SYNC handled
         self.decoder = protocol.FrameDecoder(ACCEPTED_FRAMES)
         self.last_seq = -1  # unwrapped seq of the last SYNC
         self.started = False
@@ -172,6 +186,7 @@ class PlantNode:
         elif arrival is not None:
             self.sync_origin = min(self.sync_origin, arrival - (seq - self.seq0) * self.period_s)
         self.last_seq = seq
+        self._last_sync_at = time.perf_counter()
         prepared, self._prepared = self._prepared, None
         if prepared is not None and prepared[0] == seq:
             fixes, frames = prepared[1], prepared[2]
@@ -276,6 +291,8 @@ class PlantNode:
                     timeout = min(timeout, prepare_at - now)
                 else:
                     poll_until = prepare_at + self.prepare_s + self.sync_poll_s
+                if self.busy_wait and now - self._last_sync_at < BUSY_WAIT_IDLE_S:
+                    poll_until = max(poll_until, now + timeout)
             frames = self.bus.recv_all(0.0 if now < poll_until else timeout)
             while not frames and time.perf_counter() < poll_until:
                 frames = self.bus.recv_all(0.0)

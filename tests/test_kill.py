@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
+from controller.node import HOLD_S
 from drivers.errors import WatchdogError, exit_status
 from drivers.protocol import NodeId, NodeState
 from logs.reader import read_messages, read_topic_table
@@ -119,6 +120,7 @@ def test_plant_killed_the_controller_stops_safely_within_the_sensor_watchdog(
     assert (tripped - first_silent + 1) * PERIOD_S <= SENSOR_TIMEOUT_S + PERIOD_S + 1e-9
     events = [e for _, _, e in read_messages(path, topics=["/events"])]
     assert any(e["name"] == "disarmed" and "sensor watchdog" in e["message"] for e in events)
-    # the last commands it logged after the plant fell silent held zero torque
-    silent = cycle["seq"] >= first_silent
+    # after the plant fell silent the law acted on the last encoder samples, dead-reckoned,
+    # for HOLD_S; from then on the commands it logged held zero torque
+    silent = cycle["seq"] >= first_silent + round(HOLD_S / PERIOD_S)
     assert np.all(cycle["tau1_cmd"][silent] == 0.0) and np.all(cycle["tau2_cmd"][silent] == 0.0)
