@@ -10,7 +10,9 @@ processes:
   values, in the order given once to :meth:`LogWriter.row_channel`, are packed as binary
   (one ``struct`` call) and the *sink* builds the JSON message from them;
   :meth:`LogWriter.write_rows` packs the rows of several channels at one log time in one
-  call (a controller cycle's four: ~3x cheaper than four calls right after a sleep);
+  call (a controller cycle's four: ~3x cheaper than four calls right after a sleep). When
+  nothing waits ahead of them, the rows are packed straight into the ring buffer below
+  (``struct.pack_into``): no copy of them is made, and a SIGKILL cannot lose them;
 * :meth:`LogWriter.service`, called in the loop's idle time after the torques are sent,
   serialises pending messages to JSON (orjson, about 1.5 us each) and, every
   :data:`PUT_BYTES` or :data:`PUT_INTERVAL_S`, copies the bytes into a ring buffer in
@@ -76,7 +78,8 @@ RING_BYTES = 1 << 22
 PUT_BYTES = 1 << 12
 #: ... or once this long has passed since the last copy [s]: what a SIGKILL of the writer
 #: can lose on top of the messages not yet serialised (a copy of one cycle's records cost a
-#: controller ~6 us after the loop's sleep, of 4 KiB little more).
+#: controller ~6 us after the loop's sleep, of 4 KiB little more). Rows packed straight into
+#: the ring (``_Ring.pack``) are never waiting here.
 PUT_INTERVAL_S = 0.01
 #: The sink is told about new records in the ring once this many are waiting [bytes] ...
 SEND_BYTES = 1 << 18
@@ -283,6 +286,20 @@ class _Ring:
             self._map[_RING_DATA:_RING_DATA + count - first] = data[first:count]
         self.head += count
         return count
+
+    def pack(self, record: struct.Struct, values: Sequence[Any]) -> bool:
+        """Pack ``values`` with ``record`` straight into the ring at the head and commit it,
+        if the record fits in one piece; return whether it did (nothing is written if not).
+
+        :raises struct.error: if the values do not fit the record (the head stays put)
+        """
+        start = self.head % self.size
+        if record.size > self.room() or start + record.size > self.size:
+            return False
+        record.pack_into(self._map, _RING_DATA + start, *values)
+        self.head += record.size
+        _POSITION.pack_into(self._map, _HEAD, self.head)
+        return True
 
     def commit(self) -> None:
         """Store the head in the ring, for the sink to read after the writer is gone."""
@@ -677,9 +694,14 @@ class LogWriter:
         self.close()
 
     def _queue_rows(self, group_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
-        """Pack and queue the values of a row group's messages (nothing if they do not fit)."""
+        """Pack the values of a row group's messages straight into the ring when nothing
+        waits ahead of them and they fit in one piece, else queue them (nothing is queued
+        if they do not fit the layout)."""
         record, size, members = self._groups[group_id]
         try:
+            if not self._pending and not self._out and self._ring.pack(
+                    record, (_OP_ROWS, group_id, log_time_ns, size, *values)):
+                return
             packed = record.pack(_OP_ROWS, group_id, log_time_ns, size, *values)
         except struct.error as error:
             count = len(record.format) - len(_SINK_RECORD.format)  # one code a value

@@ -534,9 +534,28 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def run_and_kill_child(path: Path, kill_after_seq: int) -> int:
+# the same stream as rows, which go straight into the ring
+CHILD_ROWS = textwrap.dedent("""
+    import sys, time
+    from logs.writer import LogWriter
+    writer = LogWriter(sys.argv[1])
+    row = writer.row_channel("/control/cycle", (
+        "seq", "t", "period_us", "lateness_us", "compute_us", "sensor_wait_us",
+        "latency_us", "deadline_miss", "skipped", "tau1_cmd", "tau2_cmd"))
+    start = time.perf_counter()
+    for seq in range(100_000):
+        time.sleep(max(0.0, start + seq * 1e-3 - time.perf_counter()))
+        writer.write_row(row, seq * 1_000_000, (
+            seq, seq * 1e-3, 1000.0, 0.0, 0.0, 0.0, 0.0, False, 0, 0.1, -0.1))
+        writer.service(0.0005)
+        if seq % 10 == 0:
+            print(seq, flush=True)
+""")
+
+
+def run_and_kill_child(path: Path, kill_after_seq: int, script: str = CHILD) -> int:
     """Run a 1 kHz writer, SIGKILL it once it passed ``kill_after_seq``; return its last seq."""
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE,
+    child = subprocess.Popen([sys.executable, "-c", script, str(path)], stdout=subprocess.PIPE,
                              text=True, cwd=Path(__file__).resolve().parents[1])
     assert child.stdout is not None
     last = -1
@@ -604,6 +623,16 @@ def test_a_killed_writer_s_sink_finishes_the_file_with_all_it_was_given(
     # lost: what service() had not copied into the ring yet, at most PUT_INTERVAL_S of it
     # (the child prints a seq after its service())
     assert seqs[-1] >= last_seq - PUT_INTERVAL_S * 1000 - 1
+
+
+def test_a_killed_writer_loses_none_of_the_rows_it_packed_into_the_ring(
+        tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    last_seq = run_and_kill_child(path, kill_after_seq=1500, script=CHILD_ROWS)
+    wait_until_finished(path)
+    seqs = [message["seq"] for _, _, message in read_messages(path)]
+    assert seqs == list(range(len(seqs)))
+    assert seqs[-1] >= last_seq  # the child prints a seq after its write_row()
 
 
 def test_a_stalled_sink_never_blocks_service_and_loses_nothing(tmp_path: Path) -> None:
