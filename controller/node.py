@@ -268,7 +268,9 @@ class ControllerNode:
         """Cycle ``k``'s reference and SYNC frame (synchronous drives), made in the slack of
         the cycle before."""
         sync = protocol.make_message("SYNC", {"seq": k & 0xFFFF}) if self.synchronous else None
-        return self.trajectory.sample(k * self.period_s), sync
+        ref = self.trajectory.sample(k * self.period_s)
+        self.law.prepare(ref)
+        return ref, sync
 
     def _receive(self, timeout: float) -> None:
         for msg in self.bus.recv_all(timeout):
@@ -409,6 +411,11 @@ class ControllerNode:
         while k < self.cycles:
             self.seq = k
             self.drives.begin_cycle(k)
+            if not self.lockstep:
+                # before the sleep, not after the SYNC: the echoes of the last torque frames
+                # (and the previous cycle's late frames, counted stale) are read off the
+                # SYNC-to-torque path
+                self._receive(0.0)
             deadline = self.clock.deadline(k)
             wake = time.perf_counter() if self.lockstep else self.clock.wait_until(deadline)
             t_sync = time.perf_counter()

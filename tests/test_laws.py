@@ -200,3 +200,25 @@ def test_reset_returns_the_law_to_its_initial_state() -> None:
                        y=ref.y_m - 0.1, theta=ref.theta, theta_dot=0.0)
     used.reset()
     assert used.update(meas, ref) == fresh.update(meas, ref)
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_prepare_ahead_gives_the_same_commands(name: str) -> None:
+    # the loop prepares each cycle's reference in the slack before; a stale preparation (of
+    # another reference) must not be used
+    trajectory = _trajectory("figure-eight", 10.0)
+    prepared, plain = _controller(name), _controller(name)
+    for k in range(300):
+        ref = trajectory.sample(k * PERIOD_S)
+        if k % 7:
+            prepared.prepare(ref)
+        else:
+            prepared.prepare(trajectory.sample((k + 1) * PERIOD_S))
+        wobble = 0.05 * math.sin(0.05 * k)
+        meas = Measurement(t=ref.t, phi1=ref.phi1_r + wobble, phi2=ref.phi2_r - wobble,
+                           phi1_dot=ref.phi1_dot_r,
+                           phi2_dot=ref.phi1_dot_r + 2.0 * PARAMS.b / PARAMS.r * ref.theta_dot_r,
+                           x=ref.x_m,
+                           y=ref.y_m - 0.1 + wobble, theta=ref.theta + wobble,
+                           theta_dot=ref.theta_dot_r)
+        assert prepared.update(meas, ref) == plain.update(meas, ref)

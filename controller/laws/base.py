@@ -100,6 +100,11 @@ class TrackingController(ABC):
     def update(self, meas: Measurement, ref: Reference) -> Command:
         """Return the torque command for measurement ``meas`` and reference ``ref``."""
 
+    def prepare(self, ref: Reference) -> None:
+        """Compute ahead what :meth:`update` needs of ``ref`` alone: the loop calls it in the
+        slack of the cycle before, off the SYNC-to-torque path. Optional (does nothing
+        here); ``update`` gives the same command with or without it."""
+
     def limit_torques(self, tau1: float, tau2: float) -> tuple[float, float, bool]:
         """Clip each torque to ± ``drive.torque_limit_Nm``; return (tau1, tau2, saturated)."""
         limit = self.drive.torque_limit_Nm

@@ -38,6 +38,8 @@ from drivers.robot import DriveSpec, RobotParams
 
 #: a 2 x 2 matrix, row-major (B11, B12, B21, B22)
 Matrix2 = tuple[float, float, float, float]
+#: the output's reference z_r [m], z_r' [m/s], z_r'' [m/s²]
+_OutputReference = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
 OUTER_OPTIONS: dict[str, float] = {
     "lambda_outer": 2.0,  # lambda of the output error [1/s]
@@ -83,6 +85,7 @@ class HierarchicalController(TrackingController):
 
     def reset(self) -> None:
         """Forget the compensation and return the estimates to the nominal values."""
+        self._prepared: tuple[Reference, _OutputReference] | None = None
         self._delta: tuple[float, float] | None = None
         self._v_prev = (0.0, 0.0)
         if self._smc is not None:
@@ -101,6 +104,19 @@ class HierarchicalController(TrackingController):
         det = b[0] * b[3] - b[1] * b[2]
         return (b[3] * w[0] - b[1] * w[1]) / det, (b[0] * w[1] - b[2] * w[0]) / det, 0.0
 
+    def prepare(self, ref: Reference) -> None:
+        """Compute the output's reference z_r, z_r' and z_r'' for ``ref`` ahead."""
+        self._prepared = (ref, self._output_reference(ref))
+
+    def _output_reference(self, ref: Reference) -> _OutputReference:
+        """Return z_r [m], z_r' [m/s] and z_r'' [m/s²] of ``ref``."""
+        br, br_t = self.jacobian(ref.theta)
+        v_r = (ref.phi1_dot_r, ref.theta_dot_r)
+        z_r = self.output(ref.x_m, ref.y_m, ref.theta)
+        zr_ddot = _add(_mul(br, (ref.phi1_ddot_r, ref.theta_ddot_r)), _mul(br_t, v_r),
+                       ref.theta_dot_r)
+        return z_r, _mul(br, v_r), zr_ddot
+
     def update(self, meas: Measurement, ref: Reference) -> Command:
         """Return the torques for ``meas`` and ``ref`` (see the module docstring)."""
         assert self._smc is not None
@@ -112,13 +128,11 @@ class HierarchicalController(TrackingController):
             self._delta = (q[0] - ref.phi1_r, q[1] - ref.theta)
             self._v_prev = q_dot
         # output error and desired output rate, w and w'
+        prepared = self._prepared
+        z_r, zr_dot, zr_ddot = (prepared[1] if prepared is not None and prepared[0] is ref
+                                else self._output_reference(ref))
         bm, bm_t = self.jacobian(meas.theta)
-        br, br_t = self.jacobian(ref.theta)
         z = self.output(meas.x, meas.y, meas.theta)
-        z_r = self.output(ref.x_m, ref.y_m, ref.theta)
-        zr_dot = _mul(br, v_r)
-        zr_ddot = _add(_mul(br, (ref.phi1_ddot_r, ref.theta_ddot_r)),
-                       _mul(br_t, v_r), ref.theta_dot_r)
         z_dot = _mul(bm, q_dot)
         lam = g["lambda_outer"]
         ez = (z_r[0] - z[0], z_r[1] - z[1])
