@@ -401,7 +401,7 @@ class PoseEKF:
         self._var_count = q_scale * var_count
         # omega = heading increment / dt; the increment is the difference of two readings of
         # k (phi2 - phi1): variance 2 * k² * 2 var_count, divided by dt² at each interval
-        self._var_rounding_dth = q_scale * 4.0 * self._k**2 * var_count
+        self._var_rounding_dth = 4.0 * self._k**2 * self._var_count
         self._slip = q_scale * slip_variance_per_rad
         self._unmodelled = q_scale * UNMODELLED_VARIANCE_PER_S
         self._var_bias_per_s = q_scale * gyro.bias_random_walk**2

@@ -535,8 +535,7 @@ class ControllerNode:
         if left is None or right is None:
             return wheels, None, math.inf
         age_l, age_r = left.age_s(now), right.age_s(now)
-        angles = (left.angle_rad + left.rate_rad_s * age_l,
-                  right.angle_rad + right.rate_rad_s * age_r)
+        angles = (left.angle_after(age_l), right.angle_after(age_r))
         return wheels, angles, max(age_l, age_r)
 
     def _bridged(self, k: int, wheels: tuple[WheelSample | None, WheelSample | None],
@@ -565,8 +564,7 @@ class ControllerNode:
             return last
         if k - last.seq > self._hold_cycles:
             return None
-        gap_s = (k - last.seq) * self.period_s
-        return WheelSample(last.angle_rad + last.rate_rad_s * gap_s, last.rate_rad_s,
+        return WheelSample(last.angle_after((k - last.seq) * self.period_s), last.rate_rad_s,
                            last.stamp_s, last.seq)
 
     @staticmethod

@@ -97,6 +97,10 @@ class WheelSample:
         """Age at ``now_s`` (``time.time()`` [s]); never negative."""
         return max(0.0, now_s - self.stamp_s)
 
+    def angle_after(self, dt_s: float) -> float:
+        """The angle dead-reckoned ``dt_s`` [s] past the sample at its rate [rad]."""
+        return self.angle_rad + self.rate_rad_s * dt_s
+
 
 @dataclass(frozen=True)
 class DriveFault:

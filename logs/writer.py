@@ -287,8 +287,9 @@ class _Ring:
         self.head += count
         return count
 
-    def pack(self, record: struct.Struct, values: Sequence[Any]) -> bool:
-        """Pack ``values`` with ``record`` straight into the ring at the head and commit it,
+    def pack(self, record: struct.Struct, head: tuple[Any, ...], values: Sequence[Any]
+             ) -> bool:
+        """Pack ``head`` then ``values`` with ``record`` straight into the ring and commit,
         if the record fits in one piece; return whether it did (nothing is written if not).
 
         :raises struct.error: if the values do not fit the record (the head stays put)
@@ -296,9 +297,9 @@ class _Ring:
         start = self.head % self.size
         if record.size > self.room() or start + record.size > self.size:
             return False
-        record.pack_into(self._map, _RING_DATA + start, *values)
+        record.pack_into(self._map, _RING_DATA + start, *head, *values)
         self.head += record.size
-        _POSITION.pack_into(self._map, _HEAD, self.head)
+        self.commit()
         return True
 
     def commit(self) -> None:
@@ -700,7 +701,7 @@ class LogWriter:
         record, size, members = self._groups[group_id]
         try:
             if not self._pending and not self._out and self._ring.pack(
-                    record, (_OP_ROWS, group_id, log_time_ns, size, *values)):
+                    record, (_OP_ROWS, group_id, log_time_ns, size), values):
                 return
             packed = record.pack(_OP_ROWS, group_id, log_time_ns, size, *values)
         except struct.error as error:
