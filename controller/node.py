@@ -53,7 +53,7 @@ from drivers.motor import WHEELS, WheelSample, driver_class, make_driver
 from drivers.protocol import EstopReason, NodeId, NodeState
 from drivers.realtime import DurationHistogram
 from drivers.robot import RobotDescription
-from logs.schemas import POSE_ROW, TRANSFORM_ROW, line_strip_scene, planar_pose_values
+from logs.schemas import line_strip_scene
 from logs.writer import LogWriter
 
 #: native frames the controller itself consumes with synchronous drives, besides the
@@ -73,10 +73,11 @@ FIX_BUDGET_S = 50e-6
 #: one, dead-reckoned at its rate, for up to this long; after that the cycle commands zero
 #: torque until the frames return (the sensor watchdog ends the run at sensor_timeout_s) [s]
 HOLD_S = 0.01
-#: Foxglove pose/tf messages are written every this many cycles (the per-cycle topics have all)
+#: the log sink writes the Foxglove poses and /tf of every this many cycles (the per-cycle
+#: topics have all)
 FOXGLOVE_EVERY = 10
 #: the loop's logging CPU time is measured on every this many cycles (prime to the periods
-#: of the Foxglove poses, the pose fixes and the heartbeats: a sample of every kind of cycle)
+#: of the pose fixes and the heartbeats: a sample of every kind of cycle)
 LOG_CPU_EVERY = 7
 
 
@@ -175,7 +176,7 @@ class ControllerNode:
         self.law = law
         self.estimator = estimator
         self.period_s = period_s
-        self.period_ns = int(round(period_s * 1e9))
+        self.period_ns = round(period_s * 1e9)
         self.cycles = cycles
         self.lockstep = lockstep
         self.safety = safety or SafetyLimits()
@@ -241,18 +242,21 @@ class ControllerNode:
                 "seq", "t", "innovation[3]", "S[9]", "nis", "accepted"),
                 constants={"sensor": "pose"}),
             "heartbeat": ch("/bus/heartbeat"), "reject": ch("/bus/rejections"),
-            "pose_est": row("/pose/estimate", POSE_ROW, schema_name="foxglove.PoseInFrame",
-                            constants={"frame_id": "world"}),
-            "pose_ref": row("/pose/reference", POSE_ROW, schema_name="foxglove.PoseInFrame",
-                            constants={"frame_id": "world"}),
-            "tf": row("/tf", TRANSFORM_ROW, schema_name="foxglove.FrameTransform",
-                      constants={"parent_frame_id": "world", "child_frame_id": "base_link"}),
             "scene": ch("/scene/reference_path", "foxglove.SceneUpdate"),
         }
+        # the Foxglove poses of every FOXGLOVE_EVERY-th cycle, made by the log sink from the
+        # cycle's rows (nothing to pack in the loop)
+        pose = self.log.pose_channel
+        pose("/pose/estimate", self._ch["state"], constants={"frame_id": "world"},
+             every=FOXGLOVE_EVERY, only_if="valid")
+        pose("/tf", self._ch["state"], schema_name="foxglove.FrameTransform",
+             constants={"parent_frame_id": "world", "child_frame_id": "base_link"},
+             every=FOXGLOVE_EVERY, only_if="valid")
+        pose("/pose/reference", self._ch["reference"], ("x_mr", "y_mr", "theta_r"),
+             constants={"frame_id": "world"}, every=FOXGLOVE_EVERY)
         #: a cycle's rows go in one call: the row group of each (with internals, with the gyro
-        #: update, the number of innovations, with the estimated Foxglove pose, with the
-        #: reference's) that occurred
-        self._cycle_rows: dict[tuple[bool, bool, int, bool, bool], int] = {}
+        #: update, the number of innovations) that occurred
+        self._cycle_rows: dict[tuple[bool, bool, int], int] = {}
 
     # -- time --------------------------------------------------------------------------
 
@@ -405,7 +409,7 @@ class ControllerNode:
         prev_wake = None
         next_progress = 0.0
         gc_disabled = not gc.isenabled()
-        hb_every = max(1, int(round(HEARTBEAT_S / self.period_s)))
+        hb_every = max(1, round(HEARTBEAT_S / self.period_s))
         next_heartbeat = 0
         ref, sync = self._ahead(0)
         while k < self.cycles:
@@ -677,25 +681,13 @@ class ControllerNode:
         gyro = bool(innovations) and innovations[0].sensor == "gyro"
         for inn in innovations:
             values += (k, t, *inn.innovation, *inn.S, inn.nis, inn.accepted)
-        # the Foxglove poses, decimated; the estimate's and the reference's in different
-        # cycles, half a decimation period apart, so that no cycle logs both
-        phase = k % FOXGLOVE_EVERY
-        estimated = phase == 0 and est.valid
-        if estimated:
-            pose = planar_pose_values(ns, est.x, est.y, est.theta)
-            values += pose + pose  # /pose/estimate, /tf
-        referenced = phase == FOXGLOVE_EVERY // 2
-        if referenced:
-            values += planar_pose_values(ns, ref.x_m, ref.y_m, ref.theta)
-        key = (internal, gyro, len(innovations), estimated, referenced)
+        key = (internal, gyro, len(innovations))
         group = self._cycle_rows.get(key)
         if group is None:
             names = ["cycle", "reference", "state", "command"]
             names += ["internal_row"] if internal else []
             names += ["innovation"] if gyro else []
             names += ["pose_innovation"] * (len(innovations) - gyro)
-            names += ["pose_est", "tf"] if estimated else []
-            names += ["pose_ref"] if referenced else []
             group = self._cycle_rows[key] = self.log.row_group([ch[name] for name in names])
         self.log.write_rows(group, ns, values)
 

@@ -57,7 +57,16 @@ from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metad
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from logs.reader import LogFileError, iter_linear_records
-from logs.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMAS, TOPICS, log_message
+from logs.schemas import (
+    MESSAGE_ENCODING,
+    POSE_ROW,
+    SCHEMA_ENCODING,
+    SCHEMAS,
+    TOPICS,
+    TRANSFORM_ROW,
+    log_message,
+    planar_pose_values,
+)
 
 #: A chunk is closed (and flushed to the OS) once its records reach this size [bytes]:
 #: mcap's default. The sink, not the loop, pays for a chunk close; the writer keeps one chunk
@@ -106,7 +115,10 @@ _SINK_RECORD = struct.Struct("<BIqI")
 # passed for another is refused.
 _FIRST_ROW_ID = 1 << 16
 (_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_FLUSH, _OP_ROW_LAYOUT, _OP_ROW_GROUP,
- _OP_ROWS) = range(7)
+ _OP_ROWS, _OP_POSE_VIEW) = range(8)
+# A pose view's payload: the value indices of x, y, yaw, the counter and the condition (-1:
+# none) in its source row, then the counter's divisor.
+_POSE_VIEW = struct.Struct("<6i")
 # struct codes of a row's JSON Schema types (little-endian, no padding)
 _ROW_CODES = {"integer": "q", "number": "d", "boolean": "?"}
 # The sink's answer to a flush request on the status pipe.
@@ -228,9 +240,23 @@ class _RowLayout:
         return cls([(tuple(path), count) for path, count in layout["fields"]],
                    layout["codes"], layout["constants"])
 
-    def message(self, payload: bytes) -> dict[str, Any]:
-        """The JSON message of one packed row."""
-        values = self.struct.unpack(payload)
+    def index(self, name: str, codes: str) -> int:
+        """The position of the single-value field ``name`` (dotted) among the row's values.
+
+        :raises ValueError: if the row has no such field, or its struct code is not in ``codes``
+        """
+        path = tuple(name.split("."))
+        i = 0
+        for field, count in self.fields:
+            if field == path and not count and self.codes[i] in codes:
+                return i
+            i += count or 1
+        kinds = {"d": "number", "q": "integer", "?": "boolean"}
+        raise ValueError(f'Expected a field of type {" or ".join(kinds[c] for c in codes)} '
+                         f'in the row, but got "{name}"')
+
+    def message(self, values: Sequence[Any]) -> dict[str, Any]:
+        """The JSON message of one row's values (unpacked with :attr:`struct`)."""
         message = dict(self.constants)
         i = 0
         for path, count in self.fields:
@@ -379,8 +405,8 @@ class LogWriter:
         self._last_send = 0.0  # perf_counter of the last doorbell
         self._last_put = 0.0  # perf_counter of the last copy into the ring
         self._told = 0  # the ring head the sink was last told
-        # row id -> (channel id, struct codes of its values)
-        self._rows: dict[int, tuple[int, str]] = {}
+        # row id -> (channel id, its layout)
+        self._rows: dict[int, tuple[int, _RowLayout]] = {}
         # (channel id, layout as the sink receives it) -> row id
         self._row_ids: dict[tuple[int, bytes], int] = {}
         # row id -> the row group of it alone (write_row)
@@ -506,10 +532,57 @@ class LogWriter:
         if row_id is not None:
             return row_id
         row_id = self._row_ids[channel_id, data] = self._new_row_id()
-        self._rows[row_id] = (channel_id, layout.codes)
+        self._rows[row_id] = (channel_id, layout)
         self._queue_record(_OP_ROW_LAYOUT, row_id, channel_id, data)
         self._row_groups[row_id] = self.row_group([row_id])
         return row_id
+
+    def pose_channel(self, topic: str, source_row: int,
+                     fields: tuple[str, str, str] = ("x", "y", "theta"), *,
+                     schema_name: str = "foxglove.PoseInFrame",
+                     constants: Mapping[str, Any] | None = None, every: int = 1,
+                     counter: str = "seq", only_if: str | None = None) -> int:
+        """Log a planar Foxglove pose on ``topic`` with each message of row ``source_row``
+        whose ``counter`` field is a multiple of ``every`` (and whose boolean ``only_if``
+        field is true); return the channel id.
+
+        The sink builds the poses, so they cost the writing loop nothing: each is the message
+        of :func:`~logs.schemas.planar_pose_values` for the source's log time and its
+        ``fields``, the position x, y [m] and yaw [rad] of the child frame in the parent one.
+
+        Parameters
+        ----------
+        schema_name : str
+            ``"foxglove.PoseInFrame"`` (its fields :data:`~logs.schemas.POSE_ROW`) or
+            ``"foxglove.FrameTransform"`` (:data:`~logs.schemas.TRANSFORM_ROW`).
+        constants : mapping, optional
+            The frame ids (``frame_id``; ``parent_frame_id`` and ``child_frame_id``).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`row_channel`; if ``source_row`` was not returned by :meth:`row_channel`,
+            it lacks a field, or ``every`` is below 1.
+        """
+        names = {"foxglove.PoseInFrame": POSE_ROW, "foxglove.FrameTransform": TRANSFORM_ROW}
+        if schema_name not in names:
+            raise ValueError(f'Expected schema "foxglove.PoseInFrame" or '
+                             f'"foxglove.FrameTransform" for a pose channel, but got '
+                             f'"{schema_name}"')
+        if source_row not in self._rows:
+            self._check_open()
+            raise ValueError(f"Expected a row id from LogWriter.row_channel(), but got "
+                             f"{source_row!r}")
+        if every < 1:
+            raise ValueError(f"Expected every >= 1, but got {every}")
+        source = self._rows[source_row][1]
+        view = _POSE_VIEW.pack(*(source.index(name, "d") for name in fields),
+                               source.index(counter, "q"),
+                               -1 if only_if is None else source.index(only_if, "?"), every)
+        row_id = self.row_channel(topic, names[schema_name], constants=constants,
+                                  schema_name=schema_name)
+        self._queue_record(_OP_POSE_VIEW, row_id, source_row, view)
+        return self._rows[row_id][0]
 
     def write_row(self, row_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
         """Queue one message of a row layout at ``log_time_ns`` [ns]: ``values`` in the
@@ -551,7 +624,7 @@ class LogWriter:
         for group_id, (_, _, known) in self._groups.items():
             if known == members:
                 return group_id
-        codes = "".join(self._rows[ident][1] for ident in members)
+        codes = "".join(self._rows[ident][1].codes for ident in members)
         group_id = self._new_row_id()
         record = struct.Struct(_SINK_RECORD.format + codes)
         self._groups[group_id] = (record, record.size - _SINK_RECORD.size, members)
@@ -829,6 +902,8 @@ class _LogSink:
         self._sequences: dict[int, int] = {}
         self._layouts: dict[int, tuple[int, _RowLayout]] = {}  # row id -> (channel id, layout)
         self._groups: dict[int, tuple[int, ...]] = {}
+        # source row id -> its pose views: (pose row id, indices and divisor of _POSE_VIEW)
+        self._poses: dict[int, list[tuple[int, tuple[int, ...]]]] = {}
         self._chunk_start_ns: int | None = None
         self._chunk_bytes = 0
 
@@ -873,14 +948,20 @@ class _LogSink:
             start = 0
             for row_id in self._groups[ident]:
                 channel_id, layout = self._layouts[row_id]
-                end = start + layout.struct.size
-                self._add_message(channel_id, value,
-                                  encode_message(layout.message(payload[start:end])))
-                start = end
+                values = layout.struct.unpack_from(payload, start)
+                start += layout.struct.size
+                self._add_message(channel_id, value, encode_message(layout.message(values)))
+                for pose_row, (ix, iy, ith, count, cond, every) in self._poses.get(row_id, ()):
+                    if values[count] % every == 0 and (cond < 0 or values[cond]):
+                        pose_channel, pose = self._layouts[pose_row]
+                        self._add_message(pose_channel, value, encode_message(pose.message(
+                            planar_pose_values(value, values[ix], values[iy], values[ith]))))
         elif op == _OP_MESSAGE:
             self._add_message(ident, value, payload)
         elif op == _OP_ROW_LAYOUT:
             self._layouts[ident] = (value, _RowLayout.from_bytes(payload))
+        elif op == _OP_POSE_VIEW:
+            self._poses.setdefault(value, []).append((ident, _POSE_VIEW.unpack(payload)))
         elif op == _OP_ROW_GROUP:
             self._groups[ident] = struct.unpack(f"<{len(payload) // 4}I", payload)
         elif op == _OP_SCHEMA:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 from controller.estimator import Estimate, PoseEKF
 from controller.laws import CONTROLLER_NAMES, Command, make_controller
@@ -11,13 +12,16 @@ from controller.node import ControllerNode
 from controller.trajectories import make_trajectory
 from drivers.robot import load_robot
 from logs.reader import read_messages
+from logs.schemas import frame_transform, pose_in_frame
 from logs.writer import LogWriter
 
 PERIOD_S = 1e-3
 
 
-def _log_cycles(path: Path, diagnostics: list[dict[str, float]]) -> None:
-    """Log one lock-step cycle per entry of ``diagnostics``, the law's values of that cycle."""
+def _log_cycles(path: Path, diagnostics: list[dict[str, float]],
+                estimates: list[Estimate] | None = None) -> None:
+    """Log one lock-step cycle per entry of ``diagnostics``, the law's values of that cycle
+    (and of ``estimates``, the estimate; default: one valid pose for all)."""
     description = load_robot()
     trajectory = make_trajectory("figure-eight", description.robot, duration_s=1.0)
     law = make_controller(CONTROLLER_NAMES[0], description.robot, description.drives,
@@ -36,7 +40,8 @@ def _log_cycles(path: Path, diagnostics: list[dict[str, float]]) -> None:
             t = k * PERIOD_S
             cmd = Command(tau1=0.1 * k, tau2=-0.1 * k, saturated=False, phi1_c=0.0,
                           theta_c=0.0, diagnostics=values)
-            node._log_cycle(k, t, trajectory.sample(t), est, cmd, (cmd.tau1, cmd.tau2),
+            node._log_cycle(k, t, trajectory.sample(t), estimates[k] if estimates else est,
+                            cmd, (cmd.tau1, cmd.tau2),
                             0.0, 0.0, 0.0, 0.0, 0.0, 0)
 
 
@@ -55,3 +60,32 @@ def test_diagnostics_whose_names_change_are_logged_as_messages_in_order(
     assert [ns for ns, _ in internal] == [k * int(PERIOD_S * 1e9) for k in range(4)]
     cycles = [m["seq"] for _, _, m in read_messages(path, ["/control/cycle"])]
     assert cycles == [0, 1, 2, 3]
+
+
+def test_foxglove_poses_are_the_logged_estimate_and_reference_of_every_tenth_cycle(
+        tmp_path: Path) -> None:
+    # the log sink makes them from the cycle's rows: the estimate's and /tf once it is valid
+    n = 31
+    estimates = [Estimate(seq=k, x=0.01 * k, y=-0.02 * k, theta=0.1 * k,
+                          P=(1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-3), v=0.5, omega=0.1,
+                          gyro_bias=0.0, valid=k >= 12, predict_only=False, innovations=())
+                 for k in range(n)]
+    path = tmp_path / "controller.mcap"
+    _log_cycles(path, [{}] * n, estimates)
+    topics = ["/estimator/state", "/control/reference", "/pose/estimate", "/tf",
+              "/pose/reference"]
+    logged: dict[str, list[tuple[int, dict[str, Any]]]] = {topic: [] for topic in topics}
+    for topic, ns, message in read_messages(path, topics):
+        logged[topic].append((ns, message))
+    ns_of = int(PERIOD_S * 1e9)
+    states = {m["seq"]: m for _, m in logged["/estimator/state"]}
+    references = {m["seq"]: m for _, m in logged["/control/reference"]}
+    assert logged["/pose/estimate"] == [
+        (k * ns_of, pose_in_frame(k * ns_of, states[k]["x"], states[k]["y"], states[k]["theta"]))
+        for k in (20, 30)]
+    assert logged["/tf"] == [
+        (k * ns_of, frame_transform(k * ns_of, states[k]["x"], states[k]["y"],
+                                    states[k]["theta"])) for k in (20, 30)]
+    assert logged["/pose/reference"] == [
+        (k * ns_of, pose_in_frame(k * ns_of, references[k]["x_mr"], references[k]["y_mr"],
+                                  references[k]["theta_r"])) for k in (0, 10, 20, 30)]

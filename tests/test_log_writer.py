@@ -352,6 +352,61 @@ def test_planar_pose_rows_are_the_foxglove_messages_of_the_helpers(tmp_path: Pat
     assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "dicts.mcap").read_bytes()
 
 
+def test_pose_channels_are_the_planar_poses_of_their_source_rows(tmp_path: Path) -> None:
+    # the sink derives them: every third /estimator/state by seq, only the valid ones; the
+    # same file as writing the poses' rows by hand
+    fields, _, constants = row_form("/estimator/state", sample_messages(0)["/estimator/state"])
+    states = []
+    for seq in range(10):
+        _, values, _ = row_form("/estimator/state", dict(
+            sample_messages(seq)["/estimator/state"], valid=seq != 6))
+        states.append(values)
+    frames = {"parent_frame_id": "world", "child_frame_id": "base_link"}
+    with LogWriter(tmp_path / "derived.mcap") as derived, \
+            LogWriter(tmp_path / "by_hand.mcap") as by_hand:
+        source = derived.row_channel("/estimator/state", fields, constants=constants)
+        derived.pose_channel("/pose/estimate", source, constants={"frame_id": "world"},
+                             every=3, only_if="valid")
+        derived.pose_channel("/tf", source, ("y", "x", "theta"),
+                             schema_name="foxglove.FrameTransform", constants=frames)
+        state = by_hand.row_channel("/estimator/state", fields, constants=constants)
+        pose = by_hand.row_channel("/pose/estimate", POSE_ROW, constants={"frame_id": "world"})
+        tf = by_hand.row_channel("/tf", TRANSFORM_ROW, constants=frames)
+        x, y, theta = (fields.index(name) for name in ("x", "y", "theta"))
+        for seq, values in enumerate(states):
+            t_ns = seq * 1_000_000
+            derived.write_row(source, t_ns, values)
+            by_hand.write_row(state, t_ns, values)
+            if seq % 3 == 0 and seq != 6:
+                by_hand.write_row(pose, t_ns, planar_pose_values(
+                    t_ns, values[x], values[y], values[theta]))
+            by_hand.write_row(tf, t_ns, planar_pose_values(
+                t_ns, values[y], values[x], values[theta]))
+    assert (tmp_path / "derived.mcap").read_bytes() == (tmp_path / "by_hand.mcap").read_bytes()
+    poses = read_topic_table(tmp_path / "derived.mcap", "/pose/estimate")
+    assert poses["timestamp.nsec"].tolist() == [0, 3_000_000, 9_000_000]
+
+
+def test_pose_channels_refuse_what_they_cannot_derive(tmp_path: Path) -> None:
+    fields, _, constants = row_form("/estimator/state", sample_messages(0)["/estimator/state"])
+    with LogWriter(tmp_path / "run.mcap") as writer:
+        source = writer.row_channel("/estimator/state", fields, constants=constants)
+        with pytest.raises(ValueError, match="row_channel"):
+            writer.pose_channel("/pose/estimate", source + 999)
+        with pytest.raises(ValueError, match='type number in the row, but got "bogus"'):
+            writer.pose_channel("/pose/estimate", source, ("x", "bogus", "theta"))
+        with pytest.raises(ValueError, match='type number in the row, but got "valid"'):
+            writer.pose_channel("/pose/estimate", source, ("x", "y", "valid"))
+        with pytest.raises(ValueError, match='type integer in the row, but got "t"'):
+            writer.pose_channel("/pose/estimate", source, counter="t")
+        with pytest.raises(ValueError, match='type boolean in the row, but got "x"'):
+            writer.pose_channel("/pose/estimate", source, only_if="x")
+        with pytest.raises(ValueError, match="every >= 1, but got 0"):
+            writer.pose_channel("/pose/estimate", source, every=0)
+        with pytest.raises(ValueError, match='for a pose channel, but got "foxglove.Log"'):
+            writer.pose_channel("/events", source, schema_name="foxglove.Log")
+
+
 def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
     fields, values, constants = row_form("/control/command", sample_messages(0)["/control/command"])
     with LogWriter(tmp_path / "run.mcap") as writer:
