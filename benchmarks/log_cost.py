@@ -4,8 +4,8 @@ A real :class:`ControllerNode` logs real-time cycles (wall-clock log times, the 
 fields filled in) to a real :class:`LogWriter` and its sink: each sample is one cycle's
 ``_log_cycle`` (its rows, with a gyro innovation and the law's diagnostics; the log sink
 makes the Foxglove poses from them) and the ``service`` call of its slack, started at a
-deadline of the controller's sleep-then-spin clock. This is the rig's ``log_cost_us`` without the bus,
-the estimator and the plant around it. The issue's target is 50 µs (5 % of 1 ms) at p99.
+deadline of the controller's sleep-then-spin clock. This is the rig's ``log_cost_us``
+without the bus, the estimator and the plant around it. The issue's target is 50 µs (5 % of 1 ms) at p99.
 
     python -m benchmarks.log_cost [--rate 1000] [--samples 20000] [--rt [--idle-poll]] [--write]
 """

@@ -119,8 +119,9 @@ _FIRST_ROW_ID = 1 << 16
 # A pose view's payload: the value indices of x, y, yaw, the counter and the condition (-1:
 # none) in its source row, then the counter's divisor.
 _POSE_VIEW = struct.Struct("<6i")
-# struct codes of a row's JSON Schema types (little-endian, no padding)
+# struct codes of a row's JSON Schema types (little-endian, no padding), and back
 _ROW_CODES = {"integer": "q", "number": "d", "boolean": "?"}
+_ROW_KINDS = {code: kind for kind, code in _ROW_CODES.items()}
 # The sink's answer to a flush request on the status pipe.
 _FLUSHED = b"F"
 # A ring position on the doorbell pipe and in the ring's header (bytes since the start).
@@ -196,6 +197,9 @@ class _RowLayout:
             low, high = node.get("minItems", 0), node.get("maxItems", math.inf)
             if length is None and low == high:
                 length = low
+            if length == 0:
+                raise ValueError(f'Expected at least one value for row array "{name}", but '
+                                 f"got none")
             if kinds == ["array"] and length is not None and low <= length <= high:
                 fields.append((path, length))
                 codes += "d" * length
@@ -240,23 +244,25 @@ class _RowLayout:
         return cls([(tuple(path), count) for path, count in layout["fields"]],
                    layout["codes"], layout["constants"])
 
-    def index(self, name: str, codes: str) -> int:
+    def index(self, name: str, kind: str) -> int:
         """The position of the single-value field ``name`` (dotted) among the row's values.
 
-        :raises ValueError: if the row has no such field, or its struct code is not in ``codes``
+        :param kind: the field's JSON Schema type: ``"number"``, ``"integer"`` or ``"boolean"``
+        :raises ValueError: if the row has no such field, or it is of another kind
         """
         path = tuple(name.split("."))
         i = 0
         for field, count in self.fields:
-            if field == path and not count and self.codes[i] in codes:
-                return i
+            if field == path:
+                found = "an array" if count else f"of type {_ROW_KINDS[self.codes[i]]}"
+                if found == f"of type {kind}":
+                    return i
+                raise ValueError(f'Expected field "{name}" of type {kind}, but it is {found}')
             i += count or 1
-        kinds = {"d": "number", "q": "integer", "?": "boolean"}
-        raise ValueError(f'Expected a field of type {" or ".join(kinds[c] for c in codes)} '
-                         f'in the row, but got "{name}"')
+        raise ValueError(f'Expected a field "{name}" of type {kind}, but the row has none')
 
     def message(self, values: Sequence[Any]) -> dict[str, Any]:
-        """The JSON message of one row's values (unpacked with :attr:`struct`)."""
+        """The JSON message of one row's values, in the order of :attr:`fields`."""
         message = dict(self.constants)
         i = 0
         for path, count in self.fields:
@@ -411,6 +417,8 @@ class LogWriter:
         self._row_ids: dict[tuple[int, bytes], int] = {}
         # row id -> the row group of it alone (write_row)
         self._row_groups: dict[int, int] = {}
+        # (pose row id, source row id, _POSE_VIEW payload) of each pose view
+        self._pose_views: set[tuple[int, int, bytes]] = set()
         # row group id -> (struct of the record with all values, payload size, row ids)
         self._groups: dict[int, tuple[struct.Struct, int, tuple[int, ...]]] = {}
         self._next_row_id = _FIRST_ROW_ID  # for rows and row groups
@@ -543,45 +551,74 @@ class LogWriter:
                      constants: Mapping[str, Any] | None = None, every: int = 1,
                      counter: str = "seq", only_if: str | None = None) -> int:
         """Log a planar Foxglove pose on ``topic`` with each message of row ``source_row``
-        whose ``counter`` field is a multiple of ``every`` (and whose boolean ``only_if``
-        field is true); return the channel id.
+        written from now on whose ``counter`` is a multiple of ``every`` (and whose
+        ``only_if`` is true); return the channel id.
 
-        The sink builds the poses, so they cost the writing loop nothing: each is the message
-        of :func:`~logs.schemas.planar_pose_values` for the source's log time and its
-        ``fields``, the position x, y [m] and yaw [rad] of the child frame in the parent one.
+        The sink builds the poses, so they cost the writing loop nothing. Each is the message
+        of :func:`~logs.schemas.planar_pose_values` for the source message's log time [ns]
+        (its ``timestamp`` too) and its ``fields``, right after the source message. The same
+        pose registered again returns the same channel and adds no messages.
 
         Parameters
         ----------
+        topic : str
+            As for :meth:`channel`.
+        source_row : int
+            A row id from :meth:`row_channel`.
+        fields : tuple of str
+            The source's number fields of the pose: x, y [m] in the pose's frame (the child
+            frame's origin in the parent frame) and the yaw about z [rad].
         schema_name : str
             ``"foxglove.PoseInFrame"`` (its fields :data:`~logs.schemas.POSE_ROW`) or
             ``"foxglove.FrameTransform"`` (:data:`~logs.schemas.TRANSFORM_ROW`).
-        constants : mapping, optional
-            The frame ids (``frame_id``; ``parent_frame_id`` and ``child_frame_id``).
+        constants : mapping
+            The frame ids, required: ``frame_id``, or ``parent_frame_id`` and
+            ``child_frame_id``.
+        every : int
+            Divisor of ``counter``, at least 1.
+        counter : str
+            An integer field of the source (its cycle number).
+        only_if : str, optional
+            A boolean field of the source.
 
         Raises
         ------
         ValueError
             As :meth:`row_channel`; if ``source_row`` was not returned by :meth:`row_channel`,
-            it lacks a field, or ``every`` is below 1.
+            it lacks a field or has it with another type, or ``every`` is not an integer >= 1.
+        TypeError
+            If a constant is not JSON-serialisable.
         """
+        self._check_open()
         names = {"foxglove.PoseInFrame": POSE_ROW, "foxglove.FrameTransform": TRANSFORM_ROW}
         if schema_name not in names:
             raise ValueError(f'Expected schema "foxglove.PoseInFrame" or '
                              f'"foxglove.FrameTransform" for a pose channel, but got '
                              f'"{schema_name}"')
         if source_row not in self._rows:
-            self._check_open()
             raise ValueError(f"Expected a row id from LogWriter.row_channel(), but got "
                              f"{source_row!r}")
-        if every < 1:
-            raise ValueError(f"Expected every >= 1, but got {every}")
-        source = self._rows[source_row][1]
-        view = _POSE_VIEW.pack(*(source.index(name, "d") for name in fields),
-                               source.index(counter, "q"),
-                               -1 if only_if is None else source.index(only_if, "?"), every)
+        if not isinstance(every, int) or every < 1:
+            raise ValueError(f"Expected an integer every >= 1, but got {every!r}")
+        channel_id, source = self._rows[source_row]
+        try:
+            view = _POSE_VIEW.pack(*(source.index(name, "number") for name in fields),
+                                   source.index(counter, "integer"),
+                                   -1 if only_if is None else source.index(only_if, "boolean"),
+                                   every)
+        except ValueError as error:
+            source_topic = self._channel_topics[channel_id]
+            raise ValueError(f'Cannot make a pose of the row on "{source_topic}": {error}'
+                             ) from None
         row_id = self.row_channel(topic, names[schema_name], constants=constants,
                                   schema_name=schema_name)
-        self._queue_record(_OP_POSE_VIEW, row_id, source_row, view)
+        if (row_id, source_row, view) not in self._pose_views:
+            self._pose_views.add((row_id, source_row, view))
+            record = _SINK_RECORD.pack(_OP_POSE_VIEW, row_id, source_row, len(view)) + view
+            if self._pending:  # behind the rows written before it, which it does not cover
+                self._pending.append(record)
+            else:
+                self._out += record
         return self._rows[row_id][0]
 
     def write_row(self, row_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
@@ -801,7 +838,7 @@ class LogWriter:
         self._out += payload
 
     def _serialise(self, item: tuple[int, int, dict[str, Any]] | bytes) -> None:
-        if isinstance(item, bytes):  # a packed row: its record is ready
+        if isinstance(item, bytes):  # a record ready (packed rows, a pose view)
             self._out += item
             self._unsent += 1
             return

@@ -391,20 +391,47 @@ def test_pose_channels_refuse_what_they_cannot_derive(tmp_path: Path) -> None:
     fields, _, constants = row_form("/estimator/state", sample_messages(0)["/estimator/state"])
     with LogWriter(tmp_path / "run.mcap") as writer:
         source = writer.row_channel("/estimator/state", fields, constants=constants)
+        pose = "/pose/estimate"
+        world = {"frame_id": "world"}
         with pytest.raises(ValueError, match="row_channel"):
-            writer.pose_channel("/pose/estimate", source + 999)
-        with pytest.raises(ValueError, match='type number in the row, but got "bogus"'):
-            writer.pose_channel("/pose/estimate", source, ("x", "bogus", "theta"))
-        with pytest.raises(ValueError, match='type number in the row, but got "valid"'):
-            writer.pose_channel("/pose/estimate", source, ("x", "y", "valid"))
-        with pytest.raises(ValueError, match='type integer in the row, but got "t"'):
-            writer.pose_channel("/pose/estimate", source, counter="t")
-        with pytest.raises(ValueError, match='type boolean in the row, but got "x"'):
-            writer.pose_channel("/pose/estimate", source, only_if="x")
-        with pytest.raises(ValueError, match="every >= 1, but got 0"):
-            writer.pose_channel("/pose/estimate", source, every=0)
+            writer.pose_channel(pose, source + 999, constants=world)
+        with pytest.raises(ValueError, match='row on "/estimator/state": Expected a field '
+                                             '"bogus" of type number, but the row has none'):
+            writer.pose_channel(pose, source, ("x", "bogus", "theta"), constants=world)
+        with pytest.raises(ValueError, match='"valid" of type number, but it is of type boolean'):
+            writer.pose_channel(pose, source, ("x", "y", "valid"), constants=world)
+        with pytest.raises(ValueError, match='"P" of type number, but it is an array'):
+            writer.pose_channel(pose, source, ("x", "y", "P"), constants=world)
+        with pytest.raises(ValueError, match='"t" of type integer, but it is of type number'):
+            writer.pose_channel(pose, source, counter="t", constants=world)
+        with pytest.raises(ValueError, match='"x" of type boolean, but it is of type number'):
+            writer.pose_channel(pose, source, only_if="x", constants=world)
+        for every in (0, 2.5):
+            with pytest.raises(ValueError, match=f"integer every >= 1, but got {every}"):
+                writer.pose_channel(pose, source, every=every, constants=world)  # type: ignore[arg-type]
         with pytest.raises(ValueError, match='for a pose channel, but got "foxglove.Log"'):
             writer.pose_channel("/events", source, schema_name="foxglove.Log")
+        with pytest.raises(ValueError, match="frame_id is missing"):
+            writer.pose_channel(pose, source)
+    with pytest.raises(ValueError, match="is closed"):
+        writer.pose_channel(pose, source, constants=world)
+
+
+def test_a_pose_channel_covers_the_rows_written_after_it_once(tmp_path: Path) -> None:
+    # rows that wait behind a message when the pose is registered get no pose; registering
+    # the same pose twice writes it once
+    fields, values, constants = row_form("/estimator/state",
+                                         sample_messages(0)["/estimator/state"])
+    path = tmp_path / "run.mcap"
+    with LogWriter(path) as writer:
+        source = writer.row_channel("/estimator/state", fields, constants=constants)
+        writer.event(0, "INFO", "start", "a message ahead of the rows")
+        writer.write_row(source, 1, values)  # queued behind the event
+        first = writer.pose_channel("/pose/estimate", source, constants={"frame_id": "world"})
+        again = writer.pose_channel("/pose/estimate", source, constants={"frame_id": "world"})
+        writer.write_row(source, 2, values)
+    assert first == again
+    assert [ns for _, ns, _ in read_messages(path, ["/pose/estimate"])] == [2]
 
 
 def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
@@ -417,6 +444,10 @@ def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
             writer.row_channel("/control/command", (*fields, "controller"))
         with pytest.raises(ValueError, match="seq more than once"):
             writer.row_channel("/control/command", (*fields, "seq"), constants=constants)
+        with pytest.raises(ValueError, match='at least one value for row array "innovation"'):
+            writer.row_channel("/estimator/innovation", ("seq", "t", "innovation[0]", "S[0]",
+                                                         "nis", "accepted"),
+                               constants={"sensor": "gyro"})
         with pytest.raises(ValueError, match='got "bogus"'):
             writer.row_channel("/control/command", (*fields, "bogus"), constants=constants)
         with pytest.raises(ValueError, match='got none: name it "innovation\\[n\\]"'):
