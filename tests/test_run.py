@@ -78,11 +78,16 @@ def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
         assert a != c, f"{log} is the same for different seeds: the seed has no effect"
 
 
-def _start_realtime(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], dict[str, int]]:
-    proc = subprocess.Popen([sys.executable, "-m", "wmr_hil", "run", "--duration", "60",
-                             "--config", tolerant_config(tmp_path),
-                             "--bus-kwargs", f"port={port}", "--out", str(tmp_path / "rt")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _start_realtime(tmp_path: Path, port: int, *, sigint_ignored: bool = False
+                    ) -> tuple[subprocess.Popen[str], dict[str, int]]:
+    """Start a 60 s real-time run; with ``sigint_ignored`` as a shell without job control
+    starts a background job (SIGINT ignored, which its children inherit)."""
+    command = [sys.executable, "-m", "wmr_hil", "run", "--duration", "60",
+               "--config", tolerant_config(tmp_path),
+               "--bus-kwargs", f"port={port}", "--out", str(tmp_path / "rt")]
+    if sigint_ignored:  # an ignored signal stays ignored across exec
+        command = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', *command]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     run_json = tmp_path / "rt" / "run.json"
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -118,9 +123,10 @@ def test_sigkill_of_either_child_ends_the_run_with_a_one_line_error(
         os.kill(pids[other], 0)
 
 
+@pytest.mark.parametrize("sigint_ignored", [False, True])
 def test_sigterm_to_the_supervisor_stops_both_children_with_finished_logs(
-        tmp_path: Path, bus_port: int) -> None:
-    proc, pids = _start_realtime(tmp_path, bus_port)
+        tmp_path: Path, bus_port: int, sigint_ignored: bool) -> None:
+    proc, pids = _start_realtime(tmp_path, bus_port, sigint_ignored=sigint_ignored)
     assert proc.poll() is None, f"the run ended before the signal: {proc.communicate()[1]}"
     proc.terminate()  # what `kill PID` and service managers send
     try:
@@ -133,6 +139,13 @@ def test_sigterm_to_the_supervisor_stops_both_children_with_finished_logs(
     for child in ("plant", "controller"):  # in sessions of their own: they must not outlive it
         with pytest.raises(ProcessLookupError):
             os.kill(pids[child], 0)
+    # the controller stopped itself (it was not killed after the grace period): its counts
+    # are in run.json, and both logs are finished
+    run = json.loads((tmp_path / "rt" / "run.json").read_text())
+    assert run["controller_stats"]["cycles"] > 0
+    for log in ("plant.mcap", "controller.mcap"):
+        with open(tmp_path / "rt" / log, "rb") as stream:
+            assert make_reader(stream, validate_crcs=True).get_summary() is not None
     for log in ("plant.mcap", "controller.mcap"):
         with open(tmp_path / "rt" / log, "rb") as stream:
             assert make_reader(stream, validate_crcs=True).get_summary() is not None

@@ -40,7 +40,7 @@ from drivers.robot import dataclass_from_mapping
 from logs.summary import format_summary_table, summarize_run
 from plant_emulator.scenarios import DEFAULT_INITIAL_OFFSET
 
-#: how long a child gets to finish after SIGINT/SIGTERM before it is killed [s]
+#: how long a child gets to finish after SIGTERM before it is killed [s]
 GRACE_S = 5.0
 
 
@@ -219,9 +219,10 @@ def _supervise(plant: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
                ctrl_out: IO[bytes], live: bool) -> int:
     """Wait for the controller to finish, watching both; return the run's exit status.
 
-    Ctrl-C (SIGINT), SIGTERM and SIGHUP stop both children the same way (the controller
-    first, with SIGINT: zero torque, disarm, finished logs), since they run in sessions of
-    their own and would otherwise outlive the supervisor.
+    Ctrl-C (SIGINT), SIGTERM and SIGHUP stop both children the same way, since they run in
+    sessions of their own and would otherwise outlive the supervisor: each gets SIGTERM, the
+    controller first (zero torque, disarm, finished logs). Not SIGINT: a supervisor started
+    in the background by a shell without job control ignores SIGINT, and so would they.
     """
     selector = selectors.DefaultSelector()
     os.set_blocking(ctrl_out.fileno(), False)
@@ -247,10 +248,10 @@ def _supervise(plant: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
                                        "controller stopped")
     except _Terminated as stop:
         interrupted, status = f"terminated ({stop})", 128 + stop.signum
-        _stop(ctrl, signal.SIGINT)
+        _stop(ctrl, signal.SIGTERM)
     except KeyboardInterrupt:
         interrupted = "interrupted"
-        _stop(ctrl, signal.SIGINT)
+        _stop(ctrl, signal.SIGTERM)
     finally:
         _stop(plant, signal.SIGTERM)
         selector.close()
