@@ -535,7 +535,10 @@ def format_summary_table(summary: Mapping[str, Any]) -> str:
         ("deadlines", (f"{ti['deadline_misses']} misses in {ti['cycles']} cycles "
                        f"({ti['skipped_slots']} slots skipped)")),
         ("estimator", (f"RMS position {_fmt(es['rms_position_m'], 1000)} mm, NEES mean "
-                       f"{_fmt(es['nees_mean'])}, {es['rejected']} updates gated out")),
+                       f"{_fmt(es['nees_mean'])}, " + (
+                           f"{es['rejected']} updates gated out" if es["sensors"]
+                           or es["nees_mean"] is None else
+                           "odometry only (no gyro or pose-fix updates)"))),
         ("bus load", (f"{_fmt(ti['bus_load_1mbit'], 100, '.0f')} % of 1 Mbit/s, "
                       f"{_fmt(ti['bus_load_500k'], 100, '.0f')} % of 500 kbit/s")),
         ("faults", (f"{fa['warnings']} warnings, {fa['errors']} errors; rejected frames: "

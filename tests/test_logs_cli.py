@@ -136,10 +136,11 @@ def test_summary_json_agrees_with_figures_recomputed_from_raw_messages(
 
 
 def _write_synthetic_run(folder: Path, cycles: int = 20, frames: bool = False,
-                         stalled: range = range(0)) -> None:
+                         stalled: range = range(0), estimates: bool = False) -> None:
     """A tiny run folder: straight-line truth 1 cm off the reference, two faults, rejections.
 
-    The plant answers the SYNCs of ``stalled`` late, all at the time of the last one.
+    The plant answers the SYNCs of ``stalled`` late, all at the time of the last one. With
+    ``estimates``, the EKF's odometry-only states, on the reference (1 cm, 1 σ, off the truth).
     """
     folder.mkdir(parents=True)
     with LogWriter(folder / "plant.mcap") as plant:
@@ -171,6 +172,13 @@ def _write_synthetic_run(folder: Path, cycles: int = 20, frames: bool = False,
                 "seq": k, "t": t, "x1r": t, "y1r": 0.5, "x2r": t, "y2r": -0.5, "x3r": t + 0.25,
                 "y3r": 0.0, "theta_r": 0.0, "phi1_r": 0.0, "phi2_r": 0.0, "phi1_c": 0.0,
                 "theta_c": 0.0, "x_mr": t, "y_mr": 0.0})
+        if estimates:
+            state = controller.channel("/estimator/state")
+            for k in range(cycles):
+                controller.write(state, k * 10_000_000, {
+                    "seq": k, "t": 0.01 * k, "x": 0.01 * k, "y": 0.0, "theta": 0.0,
+                    "P": [1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4], "v": 1.0,
+                    "omega": 0.0, "gyro_bias": 0.0, "valid": True, "predict_only": True})
         controller.event(120_000_000, "error", "watchdog", "pose sensor silent")
         controller.event(130_000_000, "info", "disarmed", "zero torque and disarm")
     (folder / "run.json").write_text(json.dumps({"controller": {"lockstep": True,
@@ -191,6 +199,18 @@ def test_summary_lists_warning_and_error_events_of_both_logs_and_rejected_frames
     assert json.loads(out)["tracking"]["rms_position_m"] == pytest.approx(0.01)
     status, out, _ = wmr_logs(capsys, "summary", tmp_path / "run")
     assert "1 warnings, 1 errors; rejected frames: plant bad_dlc 3" in out
+
+
+def test_summary_of_an_odometry_only_estimator_says_so(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # asynchronous drives without a gyro or pose fixes: a NEES with no update to hold it
+    _write_synthetic_run(tmp_path / "run", estimates=True)
+    status, out, _ = wmr_logs(capsys, "summary", tmp_path / "run")
+    assert status == 0
+    assert "NEES mean 1.00, odometry only (no gyro or pose-fix updates)" in out
+    _write_synthetic_run(tmp_path / "none")
+    status, out, _ = wmr_logs(capsys, "summary", tmp_path / "none")
+    assert "NEES mean n/a, 0 updates gated out" in out
 
 
 def test_late_plant_answers_are_compared_at_their_plant_time(tmp_path: Path) -> None:
