@@ -254,9 +254,9 @@ class _RowLayout:
         i = 0
         for field, count in self.fields:
             if field == path:
-                found = "an array" if count else f"of type {_ROW_KINDS[self.codes[i]]}"
-                if found == f"of type {kind}":
+                if not count and _ROW_KINDS[self.codes[i]] == kind:
                     return i
+                found = "an array" if count else f"of type {_ROW_KINDS[self.codes[i]]}"
                 raise ValueError(f'Expected field "{name}" of type {kind}, but it is {found}')
             i += count or 1
         raise ValueError(f'Expected a field "{name}" of type {kind}, but the row has none')
