@@ -2,8 +2,10 @@
 
 For each control rate (default 500, 1000, 2000 Hz) it measures, in this one invocation:
 the floor of a bare Python loop with the same sleep/spin policy (its own process, same
-duration), then a real-time ``wmr-hil run`` over host-local udp_multicast; and reports
-wake-up lateness p50/p99/p99.9/max, deadline-miss share, SYNC-to-torque latency p50/p99,
+duration), the floor of the cycle's frame exchange with no work between the frames
+(:mod:`benchmarks.bare_chain`, same policy and duration), then a real-time ``wmr-hil run``
+over host-local udp_multicast; and reports wake-up lateness p50/p99/p99.9/max,
+deadline-miss share, SYNC-to-torque latency p50/p99 (the exchange's floor beside it),
 CPU use and peak resident memory of each process, launch-to-first-SYNC, the estimated
 bus load at 500 kbit/s and 1 Mbit/s, the time the controller's loop spends on logging per
 cycle (queueing and serialising; ``log_cost_us`` in run.json), the CPU share of the two
@@ -48,11 +50,12 @@ watchdog_s = 1.0
 
 
 def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]:
-    """Measure the floor and one real-time run at ``rate`` Hz; return the figures."""
-    floor = json.loads(subprocess.run(
-        [sys.executable, "-m", "benchmarks.bare_loop", "--rate", str(rate), "--duration",
-         str(duration), *(flag for flag in POLICY_FLAGS if flag in extra)],
+    """Measure the floors and one real-time run at ``rate`` Hz; return the figures."""
+    floor, chain = (json.loads(subprocess.run(
+        [sys.executable, "-m", module, "--rate", str(rate), "--duration", str(duration),
+         *(flag for flag in POLICY_FLAGS if flag in extra)],
         capture_output=True, text=True, check=True).stdout)
+        for module in ("benchmarks.bare_loop", "benchmarks.bare_chain"))
     out = Path(tempfile.mkdtemp(prefix=f"wmr-bench-{int(rate)}-"))
     config = out.with_suffix(".toml")
     config.write_text(TOLERANT_CONFIG)
@@ -62,14 +65,16 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]
     result = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if result.returncode != 0:  # a row of its own: the other rates are still measured
         errors = [line for line in result.stderr.splitlines() if "error" in line]
-        return {"rate": rate, "floor": floor, "duration": duration, "folder": str(out),
+        return {"rate": rate, "floor": floor, "chain": chain, "duration": duration,
+                "folder": str(out),
                 "failed": (errors or result.stderr.strip().splitlines() or ["?"])[-1]}
     summary = summarize_run(out)
     run = json.loads((out / "run.json").read_text())
     timing = summary["timing"]
     cycles = max(1, timing["cycles"] + timing["skipped_slots"])
     return {
-        "rate": rate, "floor": floor, "timing": timing, "tracking": summary["tracking"],
+        "rate": rate, "floor": floor, "chain": chain, "timing": timing,
+        "tracking": summary["tracking"],
         "miss_share": timing["skipped_slots"] / cycles,
         "controller": run["controller_stats"]["process"],
         "plant": run["plant_stats"]["process"],
@@ -90,7 +95,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     """Return the markdown table of the benchmark rows."""
     head = ("| rate | floor lateness p50 / p99 / p99.9 / max [µs] | rig lateness p50 / p99 / "
             "p99.9 / max [µs] | p99 ÷ floor | misses rig / floor | SYNC→torque p50 / p99 "
-            "[µs] | CPU controller / plant | RSS controller / plant [MiB] | launch→1st SYNC "
+            "[µs] (exchange floor) | CPU controller / plant | RSS controller / plant [MiB] | launch→1st SYNC "
             "[s] | bus load 500k / 1M | loop's logging p50 / p99 / p99.9 [µs], wall (CPU) | "
             "log sinks' CPU controller / plant | host CPU stolen floor / rig |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
@@ -102,7 +107,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
                 f"{f['lateness_p99_us']:.0f} / {f['lateness_p999_us']:.0f} / "
                 f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |")
             continue
-        f, t = r["floor"], r["timing"]
+        f, t, ch = r["floor"], r["timing"], r["chain"]
         c, p = r["controller"], r["plant"]
         dur = float(r["duration"])
         lc, lu = r["log_cost"], r["log_cpu"]
@@ -115,8 +120,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             f"{t['lateness_p50_us']:.0f} / {t['lateness_p99_us']:.0f} / "
             f"{t['lateness_p999_us']:.0f} / {t['lateness_max_us']:.0f} | {ratio:.2f} | "
             f"{100 * float(r['miss_share']):.3f} % / {100 * f['miss_share']:.3f} % | "
-            f"{t['latency_p50_us']:.0f} / "
-            f"{t['latency_p99_us']:.0f} | "
+            f"{t['latency_p50_us']:.0f} / {t['latency_p99_us']:.0f} "
+            f"({ch['latency_p50_us']:.0f} / {ch['latency_p99_us']:.0f}) | "
             f"{100 * (c['cpu_user_s'] + c['cpu_system_s']) / dur:.0f} % / "
             f"{100 * (p['cpu_user_s'] + p['cpu_system_s']) / dur:.0f} % | "
             f"{c['peak_rss_mib']:.0f} / {p['peak_rss_mib']:.0f} | {r['first_sync_s']:.2f} | "
