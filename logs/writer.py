@@ -712,11 +712,14 @@ class LogWriter:
             channel_id = self.channel("/events")
         self.write(channel_id, log_time_ns, log_message(log_time_ns, level, name, text))
 
-    def service(self, budget_s: float) -> None:
+    def service(self, budget_s: float, *, wait: bool = False) -> None:
         """Serialise pending messages for about ``budget_s`` seconds and pass them to the sink.
 
-        Always makes progress (at least one message); never blocks (what the ring has no
-        room for now goes with the next call).
+        Always makes progress (at least one message). Without ``wait`` it never blocks: what
+        the ring has no room for now goes with the next call. With ``wait`` it sleeps for
+        room in the ring until everything is handed over or the budget is spent: the
+        backpressure for a caller whose sink falls behind (:attr:`backlog`), which would
+        otherwise keep the records in memory without bound.
 
         Raises
         ------
@@ -734,7 +737,7 @@ class LogWriter:
                 if time.perf_counter() >= deadline:
                     break
         finally:
-            self._send(block=False)
+            self._send(block=wait, until=deadline)
 
     def flush(self) -> None:
         """Serialise everything pending; wait until the sink has closed the open chunk and
@@ -851,10 +854,11 @@ class LogWriter:
         self._queue_record(_OP_MESSAGE, channel_id, log_time_ns, data)
         self._unsent += 1
 
-    def _send(self, *, block: bool) -> None:
+    def _send(self, *, block: bool, until: float | None = None) -> None:
         """Move the serialised records into the ring once :data:`PUT_BYTES` or
-        :data:`PUT_INTERVAL_S` is due (all of them when ``block``, waiting for room); ring
-        the doorbell when :data:`SEND_BYTES` or :data:`SEND_INTERVAL_S` is due."""
+        :data:`PUT_INTERVAL_S` is due (all of them when ``block``, waiting for room, until
+        the perf_counter time ``until`` if given); ring the doorbell when :data:`SEND_BYTES`
+        or :data:`SEND_INTERVAL_S` is due."""
         ring, out = self._ring, self._out
         now = time.perf_counter()
         if not block and len(out) < PUT_BYTES and now - self._last_put < PUT_INTERVAL_S:
@@ -872,10 +876,10 @@ class LogWriter:
             if ring.head - self._told >= SEND_BYTES or (
                     ring.head > self._told and now - self._last_send >= SEND_INTERVAL_S):
                 self._ring_doorbell()
-            if not out or not block:
+            if not out or not block or (until is not None and now >= until):
                 return
             self._ring_doorbell()  # a full ring: make sure the sink knows, and is alive
-            time.sleep(_RING_POLL_S)
+            time.sleep(_RING_POLL_S if until is None else min(_RING_POLL_S, until - now))
 
     def _read_tails(self) -> None:
         """Take the newest of the tails the sink has answered with."""

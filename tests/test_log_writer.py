@@ -739,6 +739,29 @@ def test_a_stalled_sink_never_blocks_service_and_loses_nothing(tmp_path: Path) -
     assert texts == [f"{k:08d}" for k in range(count)]
 
 
+def test_a_waiting_service_hands_the_backlog_over_once_the_sink_runs_again(
+        tmp_path: Path) -> None:
+    path = tmp_path / "backlog.mcap"
+    writer = LogWriter(path)
+    os.kill(writer.sink_pid, signal.SIGSTOP)
+    try:
+        count = 0
+        while writer.backlog < 10_000:
+            writer.event(count, "INFO", "test", f"{count:08d}" + "x" * 200)
+            writer.service(1.0)
+            count += 1
+        backlog = writer.backlog
+        writer.service(0.05, wait=True)  # a stalled sink: the wait ends with its budget
+        assert writer.backlog == backlog
+    finally:
+        os.kill(writer.sink_pid, signal.SIGCONT)
+    writer.service(60.0, wait=True)  # waits for room until all is handed over
+    assert writer.backlog == 0
+    writer.close()
+    texts = [m["message"][:8] for _, _, m in read_messages(path)]
+    assert texts == [f"{k:08d}" for k in range(count)]
+
+
 def test_a_dead_sink_is_a_one_line_log_file_error_not_a_hang(tmp_path: Path) -> None:
     writer = LogWriter(tmp_path / "run.mcap")
     channel = writer.channel("/bus/heartbeat")
