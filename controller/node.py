@@ -62,8 +62,10 @@ SENSOR_FRAMES = ("ESTOP", "IMU", "POSE_FIX_XY", "POSE_FIX_HEADING", "HEARTBEAT_I
                  "HEARTBEAT_POSE_SENSOR")
 #: native sensor nodes whose heartbeats the handshake waits for (synchronous drives)
 SENSOR_NODES = (int(NodeId.IMU), int(NodeId.POSE_SENSOR))
-#: log messages queued beyond this are serialised even at the cost of the next deadline
+#: log messages queued beyond this: the loop waits for its log sink after the cycle's torques
 MAX_LOG_BACKLOG = 20000
+#: ... for up to this long [s], even at the cost of the next deadlines
+BACKLOG_WAIT_S = 0.005
 #: heartbeat period of the controller node [s]
 HEARTBEAT_S = 0.1
 #: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
@@ -457,22 +459,35 @@ class ControllerNode:
                     self.fixes, None if self.lockstep else FIX_BUDGET_S)
                 self.fixes = []
                 est = dataclasses.replace(post, innovations=est.innovations + post.innovations)
-            nxt = k + 1 if self.lockstep else self.clock.next_slot(k, time.perf_counter())
+            # the CPU clock is a system call (1.5-3 us): read on every LOG_CPU_EVERY-th cycle,
+            # outside the wall time
+            sample_cpu = k % LOG_CPU_EVERY == 0
+            log_s = log_cpu_s = headroom = 0.0
+            if self.log.backlog > MAX_LOG_BACKLOG:
+                # the log sink cannot keep up (both CPUs busy): the loop waits for it here,
+                # before the next slot is chosen, as losing slots (skipped and counted) beats
+                # losing log data or keeping it in memory without bound; it then resumes a
+                # period or more ahead, so that the rest of this cycle cannot make it late
+                cpu_log = time.thread_time() if sample_cpu else 0.0
+                t_log = time.perf_counter()
+                self.log.service(BACKLOG_WAIT_S, wait=True)
+                log_s = time.perf_counter() - t_log
+                log_cpu_s = time.thread_time() - cpu_log if sample_cpu else 0.0
+                headroom = self.period_s
+            nxt = (k + 1 if self.lockstep
+                   else self.clock.next_slot(k, time.perf_counter() + headroom))
             missed = nxt - (k + 1)
             self.stats.cycles += 1
             self.stats.skipped += missed
             if missed:
                 self.stats.deadline_misses += 1
-            # the CPU clock is a system call (1.5-3 us): read on every LOG_CPU_EVERY-th cycle,
-            # outside the wall time
-            sample_cpu = k % LOG_CPU_EVERY == 0
             cpu_log = time.thread_time() if sample_cpu else 0.0
             t_log = time.perf_counter()
             self._log_cycle(k, t, ref, est, cmd, sent, wake - deadline,
                             (wake - prev_wake) if prev_wake is not None else self.period_s,
                             sensor_wait, t_done - t_sensors, t_done - t_sync, missed)
-            log_s = time.perf_counter() - t_log
-            log_cpu_s = time.thread_time() - cpu_log if sample_cpu else 0.0
+            log_s += time.perf_counter() - t_log
+            log_cpu_s += time.thread_time() - cpu_log if sample_cpu else 0.0
             prev_wake = wake
             self.pending.pop(k, None)
             self._check_safety(k, wheels, sensor_wait)
@@ -487,10 +502,6 @@ class ControllerNode:
                       - time.perf_counter())
             if self.lockstep:
                 budget = 0.01
-            elif self.log.backlog > MAX_LOG_BACKLOG:
-                # the loop cannot keep up with its log: losing slots beats losing log data
-                # or growing without bound; the slots this costs are skipped and counted
-                budget = max(budget, 0.005)
             if budget > 0.0:
                 cpu_log = time.thread_time() if sample_cpu else 0.0
                 t_log = time.perf_counter()
