@@ -10,9 +10,11 @@ through the end of the period and the answer is sampled and encoded, so that the
 only for the send calls (a command that arrives in that window is held from the next
 period); then it polls for the SYNC instead of sleeping (a sleeping process wakes tens of
 microseconds late). So a SYNC gets the state at the end of its period on the SYNC schedule,
-even when it comes late. When another SYNC than the expected one comes (the controller
-skipped a slot), the answer is sampled anew from the last whole substep, and the prepared
-answer's pose fixes go with it. Plant time starts at the first SYNC and runs on the
+even when it comes late. While no SYNC comes (the controller skips slots), the plant keeps
+to the schedule: once a slot's poll window has closed it prepares the next slot's answer,
+so that a SYNC after a gap does not wait for the gap's integration. When another SYNC than
+the expected one comes, the answer is sampled anew from the last whole substep, and the
+prepared answer's pose fixes go with it. Plant time starts at the first SYNC and runs on the
 controller's schedule as the earliest SYNC arrivals show it (the first may come late).
 
 With ``busy_wait`` (the default scheduling: no ``--rt``) the plant polls between its poll
@@ -26,6 +28,7 @@ real-time throttling, and ``--idle-poll`` keeps its CPU from halting instead.
 from __future__ import annotations
 
 import gc
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -112,25 +115,37 @@ class PlantNode:
             return max(self.last_seq if seq is None else seq, 0) * self.period_ns
         return time.time_ns()
 
-    def _next_sync(self) -> float:
-        """perf_counter time at which the next SYNC is expected (real time, started)."""
-        return self.sync_origin + (self.last_seq + 1 - self.seq0) * self.period_s
+    def _expected(self, now: float) -> int:
+        """The seq of the SYNC expected next at perf_counter time ``now`` (real time,
+        started): the one after the last, or, while the controller skips slots, the first
+        whose poll window is still open."""
+        slot = math.ceil((now - self.sync_poll_s - self.sync_origin) / self.period_s)
+        return max(self.last_seq + 1, self.seq0 + slot)
+
+    def _next_sync(self, now: float) -> float:
+        """perf_counter time at which the SYNC expected at ``now`` is due (real time,
+        started)."""
+        return self.sync_origin + (self._expected(now) - self.seq0) * self.period_s
 
     def _catch_up(self, now: float) -> None:
         """Integrate the whole substeps elapsed on the wall clock, and from prepare_s before
         the expected SYNC through the end of its period and make its answer (real time
-        only)."""
+        only). An answer prepared for a slot the controller skipped is replaced; its pose
+        fixes go with the new one."""
         if self.lockstep or not self.started:
             return
+        expected = self._expected(now)
         due = int((now - self.sync_origin) / self.plant.substep_s)
-        prepare = now >= self._next_sync() - self.prepare_s
+        prepare = now >= self._next_sync(now) - self.prepare_s
         if prepare:
-            due = max(due, (self.last_seq + 1 - self.seq0) * self.plant_substeps())
+            due = max(due, (expected - self.seq0) * self.plant_substeps())
         if due > self.substeps_done:
             self.plant.advance(due - self.substeps_done)
             self.substeps_done = due
-        if prepare and self._prepared is None:
-            self._prepared = (self.last_seq + 1, *self._answer(self.last_seq + 1))
+        stale = self._prepared
+        if prepare and (stale is None or stale[0] != expected):
+            fixes, frames = self._answer(expected)
+            self._prepared = (expected, fixes if stale is None else stale[1] + fixes, frames)
 
     # -- frames ------------------------------------------------------------------------
 
@@ -286,7 +301,7 @@ class PlantNode:
             timeout = 0.05 if self.lockstep else 0.01
             poll_until = 0.0
             if self.started and not self.lockstep:
-                prepare_at = self._next_sync() - self.prepare_s
+                prepare_at = self._next_sync(now) - self.prepare_s
                 if now < prepare_at:
                     timeout = min(timeout, prepare_at - now)
                 else:
@@ -307,7 +322,8 @@ class PlantNode:
                 continue
             if self.started:
                 self._log_events(self.log_time_ns(), self.last_seq)
-                budget = self._next_sync() - self.prepare_s - time.perf_counter() - 50e-6
+                now = time.perf_counter()
+                budget = self._next_sync(now) - self.prepare_s - now - 50e-6
                 if budget > 0.0:
                     self.log.service(budget)
                     if not gc.isenabled() and self.last_seq % 100 == 0:

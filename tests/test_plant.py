@@ -264,10 +264,11 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
         for seq, delay in ((0, 4e-4), (1, 1e-4), (2, 3e-4)):
             node.on_sync(seq, base + seq * PERIOD_S + delay)
         next_sync = base + 1e-4 + 3 * PERIOD_S
-        assert node._next_sync() == pytest.approx(next_sync, abs=1e-9)
+        last_arrival = base + 2 * PERIOD_S + 3e-4
+        assert node._next_sync(last_arrival) == pytest.approx(next_sync, abs=1e-9)
         # before the prepare point: only what the wall clock says is due (the node's own
         # figure from here on: the sum above may round to the other side of it)
-        next_sync = node._next_sync()
+        next_sync = node._next_sync(last_arrival)
         node._catch_up(next_sync - node.prepare_s - 1e-5)
         assert node.substeps_done < 3 * substeps
         # from it: through the end of the period, ahead of the wall clock
@@ -288,8 +289,8 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
             assert node._prepared is None
             # SYNC 5 when 4 was expected (the controller skipped a slot): a new sample, and
             # the prepared answer's pose fixes go too
-            assert node._next_sync() == pytest.approx(next_sync + PERIOD_S, abs=1e-9)
-            node._catch_up(node._next_sync() - node.prepare_s)
+            assert node._next_sync(next_sync) == pytest.approx(next_sync + PERIOD_S, abs=1e-9)
+            node._catch_up(node._next_sync(next_sync) - node.prepare_s)
             assert node._prepared is not None and node._prepared[0] == 4
             fix = node._frame("POSE_FIX_XY", {"x": 1.0, "y": 2.0, "seq": 4})
             node._prepared = (4, [fix], node._prepared[2])
@@ -299,3 +300,45 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
                 answer.append(msg)
             assert answer[0].data == fix.data
             assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [5, 5, 5]
+
+
+def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
+        tmp_path: Path) -> None:
+    plant = make_plant()
+    substeps = plant.scenario.substeps
+    decoder = protocol.FrameDecoder()
+    with can.Bus(interface="virtual", channel="plant-skip") as bus, \
+            can.Bus(interface="virtual", channel="plant-skip") as controller, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        node = PlantNode(plant, NodeBus(bus, "plant"), log, period_s=PERIOD_S, lockstep=False)
+        base = time.perf_counter()
+        node.on_sync(0, base)
+        while controller.recv(0.0) is not None:
+            pass
+        fix = node._frame("POSE_FIX_XY", {"x": 1.0, "y": 2.0, "seq": 3})
+        # no SYNC 1..5 (a controller waiting for its log): each slot's answer is prepared
+        # in turn, integrated through the end of its period, once the window of the slot
+        # before has closed
+        for seq in range(1, 6):
+            at = base + seq * PERIOD_S
+            node._catch_up(at - node.prepare_s)
+            assert node._prepared is not None and node._prepared[0] == seq
+            assert node.substeps_done == seq * substeps
+            if seq == 3:
+                node._prepared = (3, [fix], node._prepared[2])
+            if seq > 3:  # a skipped slot's pose fixes are still measurements
+                assert node._prepared[1][0].data == fix.data
+            closed = at + node.sync_poll_s + 1e-6
+            node._catch_up(closed)
+            assert node._expected(closed) == seq + 1
+        # SYNC 6 on time gets the answer made at its prepare point, the fix of slot 3 first
+        at = base + 6 * PERIOD_S
+        node._catch_up(at - node.prepare_s)
+        prepared = node._prepared
+        assert prepared is not None and prepared[0] == 6
+        assert node.substeps_done == 6 * substeps
+        node.on_sync(6, at)
+        answer = [controller.recv(1.0) for _ in prepared[1] + prepared[2]]
+        assert [m.data for m in answer] == [m.data for m in prepared[1] + prepared[2]]
+        assert answer[0].data == fix.data
+        assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [6, 6, 6]
