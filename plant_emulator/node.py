@@ -293,21 +293,20 @@ class PlantNode:
         """
         while True:
             now = time.perf_counter()
-            if not self.lockstep or not self.started:
-                if now >= self.next_heartbeat:
-                    self._catch_up(now)
-                    self.send_heartbeats()
-                    self.next_heartbeat = now + HEARTBEAT_S
+            if (not self.lockstep or not self.started) and now >= self.next_heartbeat:
+                self._catch_up(now)
+                self.send_heartbeats()
+                self.next_heartbeat = now + HEARTBEAT_S
             timeout = 0.05 if self.lockstep else 0.01
             poll_until = 0.0
             if self.started and not self.lockstep:
                 prepare_at = self._next_sync(now) - self.prepare_s
-                if now < prepare_at:
-                    timeout = min(timeout, prepare_at - now)
-                else:
+                if now >= prepare_at:  # the expected SYNC's poll window
                     poll_until = prepare_at + self.prepare_s + self.sync_poll_s
-                if self.busy_wait and now - self._last_sync_at < BUSY_WAIT_IDLE_S:
-                    poll_until = max(poll_until, now + timeout)
+                else:
+                    timeout = min(timeout, prepare_at - now)
+                    if self.busy_wait and now - self._last_sync_at < BUSY_WAIT_IDLE_S:
+                        poll_until = now + timeout  # poll up to the next prepare point
             frames = self.bus.recv_all(0.0 if now < poll_until else timeout)
             while not frames and time.perf_counter() < poll_until:
                 frames = self.bus.recv_all(0.0)
