@@ -16,7 +16,6 @@ import math
 import time
 from dataclasses import dataclass
 
-
 #: default spin window before each deadline [s]
 DEFAULT_SPIN_S = 200e-6
 
@@ -58,5 +57,5 @@ class DeadlineClock:
         """
         nxt = k + 1
         if now > self.deadline(nxt):
-            nxt = int(math.floor((now - self.t0) / self.period_s)) + 1
+            nxt = math.floor((now - self.t0) / self.period_s) + 1
         return nxt

@@ -70,7 +70,7 @@ class RunOptions:
     @property
     def cycles(self) -> int:
         """Number of control cycles in the run."""
-        return int(round(self.duration_s * self.rate_hz))
+        return round(self.duration_s * self.rate_hz)
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -207,7 +207,7 @@ def parse_pose(text: str, flag: str = "--initial-pose") -> tuple[float, float, f
 
 def default_run_folder() -> Path:
     """Return ``runs/<UTC timestamp>`` (not created)."""
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
     return Path("runs") / stamp
 
 

@@ -736,7 +736,7 @@ def _pack(
         for field in codec.fields:
             value = values[field.name]
             if not field.low <= value <= field.high:
-                if not saturate or value != value:  # NaN cannot be clipped
+                if not saturate or math.isnan(value):  # NaN cannot be clipped
                     raise _value_error(frame, field, value)
                 value = field.minimum if value < field.low else field.maximum
                 clipped.append(field.name)

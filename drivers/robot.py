@@ -51,7 +51,7 @@ class RobotParams:
     #: body half-width [m]
     w: float = 0.4
     #: body half-length [m]
-    l: float = 0.5  # noqa: E741  (the paper's symbol)
+    l: float = 0.5  # the paper's symbol
 
     @property
     def a1(self) -> float:

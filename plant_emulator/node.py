@@ -78,7 +78,7 @@ class PlantNode:
         self.bus = bus
         self.log = log
         self.period_s = period_s
-        self.period_ns = int(round(period_s * 1e9))
+        self.period_ns = round(period_s * 1e9)
         self.lockstep = lockstep
         #: real time: how long before an expected SYNC the plant prepares, and how long past
         #: it it polls for the SYNC [s]
@@ -211,7 +211,7 @@ class PlantNode:
                 fixes = prepared[1] + fixes
         # Heartbeats and fixes go before the per-cycle frames: the controller completes a
         # cycle on the latter, so in lock-step everything of cycle k is consumed in cycle k.
-        if self.lockstep and seq % max(1, int(round(HEARTBEAT_S / self.period_s))) == 0:
+        if self.lockstep and seq % max(1, round(HEARTBEAT_S / self.period_s)) == 0:
             self.send_heartbeats()
         send = self.bus.send
         for msg in fixes:
@@ -240,7 +240,7 @@ class PlantNode:
 
     def plant_substeps(self) -> int:
         """Substeps per control period."""
-        return int(round(self.period_s / self.plant.substep_s))
+        return round(self.period_s / self.plant.substep_s)
 
     def _frame(self, name: str, values: dict[str, float | int]) -> can.Message:
         data, clipped = protocol.encode_saturated(name, values)

@@ -505,26 +505,26 @@ def test_dlc_disagreeing_with_the_data_length_is_rejected() -> None:
         (
             0x185,
             (31416).to_bytes(2, "little") + bytes([0, 0, 50]),
-            'Expected signal "heading" value smaller than or equal to 3.141592653589793 in '
-            'message "POSE_FIX_HEADING", but got 3.1416 (raw 31416).',
+            ('Expected signal "heading" value smaller than or equal to 3.141592653589793 in '
+             'message "POSE_FIX_HEADING", but got 3.1416 (raw 31416).'),
         ),
         (
             0x201,
             bytes([0, 0, 0, 0, 0b10]),
-            'Expected signal "flags" value smaller than or equal to 1 in message "TORQUE_L", '
-            "but got 2.",
+            ('Expected signal "flags" value smaller than or equal to 1 in message "TORQUE_L", '
+             "but got 2."),
         ),
         (
             0x000,
             bytes([0, 0]),
-            'Expected signal "command" value greater than or equal to 1 in message "NMT", '
-            "but got 0.",
+            ('Expected signal "command" value greater than or equal to 1 in message "NMT", '
+             "but got 0."),
         ),
         (
             0x702,
             bytes([5, 0, 0, 0]),
-            'Expected signal "state" value smaller than or equal to 4 in message '
-            '"HEARTBEAT_DRIVE_LEFT", but got 5.',
+            ('Expected signal "state" value smaller than or equal to 4 in message '
+             '"HEARTBEAT_DRIVE_LEFT", but got 5.'),
         ),
     ],
     ids=["heading_beyond_pi", "torque_flags_reserved_bit", "nmt_command_zero", "state_unknown"],

@@ -42,7 +42,7 @@ def tolerant_config(tmp_path: Path) -> str:
 
 def wmr_hil(*argv: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "wmr_hil", *argv], capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, check=False)
 
 
 def lockstep_run(out: Path, port: int, *extra: str) -> subprocess.CompletedProcess[str]:
@@ -158,7 +158,7 @@ def test_processes_run_alone_in_two_terminals(tmp_path: Path, bus_port: int) -> 
     try:
         ctrl = subprocess.run([sys.executable, "-m", "controller", *bus, "--duration", "2",
                                "--progress", "none"], capture_output=True, text=True,
-                              timeout=120)
+                              timeout=120, check=False)
         assert ctrl.returncode == 0, ctrl.stderr
     finally:
         plant.send_signal(signal.SIGINT)
@@ -171,7 +171,7 @@ def test_processes_run_alone_in_two_terminals(tmp_path: Path, bus_port: int) -> 
 def test_controller_without_plant_times_out_with_a_hint(tmp_path: Path, bus_port: int) -> None:
     result = subprocess.run([sys.executable, "-m", "controller", "--bus-kwargs",
                              f"port={bus_port}", "--duration", "1", "--out", str(tmp_path)],
-                            capture_output=True, text=True, timeout=60)
+                            capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 3
     assert result.stderr.strip().splitlines()[-1].startswith(
         "wmr-controller: error: no heartbeat from the plant")

@@ -38,7 +38,7 @@ def _run_folder(name: str) -> Path:
 
 def _wmr_hil(*argv: str, timeout: float = 400) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "wmr_hil", "run", *argv],
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, check=False)
 
 
 #: real time under emulation: watchdogs wide enough for a 10 Hz loop on a slow CPU
