@@ -122,10 +122,14 @@ class PlantNode:
         slot = math.ceil((now - self.sync_poll_s - self.sync_origin) / self.period_s)
         return max(self.last_seq + 1, self.seq0 + slot)
 
+    def _sync_time(self, seq: int) -> float:
+        """perf_counter time at which SYNC ``seq`` is due (real time, started)."""
+        return self.sync_origin + (seq - self.seq0) * self.period_s
+
     def _next_sync(self, now: float) -> float:
         """perf_counter time at which the SYNC expected at ``now`` is due (real time,
         started)."""
-        return self.sync_origin + (self._expected(now) - self.seq0) * self.period_s
+        return self._sync_time(self._expected(now))
 
     def _catch_up(self, now: float) -> None:
         """Integrate the whole substeps elapsed on the wall clock, and from prepare_s before
@@ -136,7 +140,7 @@ class PlantNode:
             return
         expected = self._expected(now)
         due = int((now - self.sync_origin) / self.plant.substep_s)
-        prepare = now >= self._next_sync(now) - self.prepare_s
+        prepare = now >= self._sync_time(expected) - self.prepare_s
         if prepare:
             due = max(due, (expected - self.seq0) * self.plant_substeps())
         if due > self.substeps_done:
