@@ -101,9 +101,9 @@ def run(args: argparse.Namespace) -> int:
     folder = prepare_run_folder(options.out)
     initial_pose = parse_pose(args.initial_pose) if args.initial_pose else None
     accept = accepted_ids(options.drives, description)
-    bus, choice = open_bus(args, role="controller", accept_ids=accept,
-                           announce=_announce)
-    bus = wrap_bus(bus, faults, role="controller", seed=options.seed,
+    node_bus, choice = open_bus(args, role="controller", accept_ids=accept,
+                                announce=_announce)
+    bus = wrap_bus(node_bus, faults, role="controller", seed=options.seed,
                    lockstep=options.lockstep, period_s=options.period_s)
     if options.rt:
         print(f"controller: {rt_text}", file=sys.stderr)

@@ -47,7 +47,7 @@ from controller.laws import Command, Measurement, TrackingController
 from controller.timing import DeadlineClock
 from controller.trajectories import Reference, Trajectory
 from drivers import protocol
-from drivers.bus import NodeBus
+from drivers.bus import FrameBus
 from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.motor import WHEELS, WheelSample, driver_class, make_driver
 from drivers.protocol import EstopReason, NodeId, NodeState
@@ -165,7 +165,7 @@ class ControllerNode:
     :raises ConfigError: when the back-end refuses the description or the clock
     """
 
-    def __init__(self, bus: NodeBus, log: LogWriter, description: RobotDescription,
+    def __init__(self, bus: FrameBus, log: LogWriter, description: RobotDescription,
                  trajectory: Trajectory, law: TrackingController, estimator: PoseEKF, *,
                  period_s: float, cycles: int, lockstep: bool,
                  safety: SafetyLimits | None = None, progress: Any = None,

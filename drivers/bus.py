@@ -24,7 +24,7 @@ import struct
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import can
 import can.cli
@@ -346,6 +346,41 @@ def open_can_bus(choice: BusChoice, can_filters: Sequence[dict[str, int]] | None
         raise BusUnavailableError(
             f"cannot open {choice.interface} channel {choice.channel}: {text}{hint}"
         ) from None
+
+
+class FrameBus(Protocol):
+    """What a node needs of its bus: :class:`NodeBus`, or one with faults in front of it
+    (:class:`drivers.faults.FaultyBus`)."""
+
+    #: called as ``hook(msg, "tx" | "rx")`` for every frame (``--log-frames``)
+    hook: FrameHook | None
+    #: frames sent and received (own echoes excluded)
+    sent: int
+    received: int
+
+    @property
+    def bus(self) -> can.BusABC:
+        """The python-can bus underneath."""
+
+    @property
+    def tag(self) -> str:
+        """This node's channel tag."""
+
+    @property
+    def echoes(self) -> int:
+        """Own echoes dropped."""
+
+    def send(self, msg: can.Message) -> None:
+        """Send ``msg`` as this node's."""
+
+    def recv_all(self, timeout: float | None) -> list[can.Message]:
+        """Wait up to ``timeout`` seconds for a frame, then return all queued ones."""
+
+    def cycle_answered(self, seq: int) -> bool:
+        """Lock-step: whether the plant is known to have answered SYNC ``seq`` in full."""
+
+    def shutdown(self) -> None:
+        """Close the bus; safe to call twice."""
 
 
 class NodeBus:

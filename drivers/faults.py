@@ -58,7 +58,7 @@ import can
 import numpy as np
 
 from drivers import protocol
-from drivers.bus import FrameHook, HostLocalMulticastBus, NodeBus
+from drivers.bus import FrameBus, FrameHook, HostLocalMulticastBus, NodeBus
 from drivers.errors import ConfigError
 
 __all__ = [
@@ -399,8 +399,8 @@ def _corrupted(msg: can.Message, rng: np.random.Generator) -> can.Message:
 class FaultyBus:
     """A :class:`~drivers.bus.NodeBus` with seeded faults on the frames its node sends.
 
-    It has NodeBus's interface (``send``, ``recv_all``, ``shutdown``, ``hook``, ``tag``,
-    ``sent``, ``received``, ``echoes``, ``bus``) and counts what it did in :attr:`injected`.
+    It is a :class:`~drivers.bus.FrameBus`, as NodeBus is, and counts what it did in
+    :attr:`injected`.
     ``sent`` counts the frames the node asked to send; ``hook`` sees the frames as they go
     on the wire (after the faults) and as they are handed to the node.
 
@@ -456,7 +456,7 @@ class FaultyBus:
                                               name=f"{role}-fault-release", daemon=True)
             self._releaser.start()
 
-    # NodeBus attributes ---------------------------------------------------------------
+    # FrameBus attributes --------------------------------------------------------------
 
     @property
     def bus(self) -> can.BusABC:
@@ -669,7 +669,7 @@ class FaultyBus:
 
 
 def wrap_bus(bus: NodeBus, faults: FaultConfig, *, role: str, seed: int, lockstep: bool,
-             period_s: float) -> NodeBus | FaultyBus:
+             period_s: float) -> FrameBus:
     """Return ``bus`` with the bus-level faults of ``role`` in front of it.
 
     Without any fault the bus is returned unchanged. With faults, both nodes are wrapped

@@ -85,9 +85,9 @@ def run(args: argparse.Namespace) -> int:
         return serve_odrive(args, options, plant, initial_state=state, faults=faults,
                             rt_text=rt_text, folder=folder, announce=_announce)
     accept = [protocol.FRAME_BY_NAME[name].frame_id for name in ACCEPTED_FRAMES]
-    bus, choice = open_bus(args, role="plant", accept_ids=accept,
-                           announce=_announce)
-    bus = wrap_bus(bus, faults, role="plant", seed=options.seed, lockstep=options.lockstep,
+    node_bus, choice = open_bus(args, role="plant", accept_ids=accept,
+                                announce=_announce)
+    bus = wrap_bus(node_bus, faults, role="plant", seed=options.seed, lockstep=options.lockstep,
                    period_s=options.period_s)
     signal.signal(signal.SIGTERM, _terminate)
     if options.rt:

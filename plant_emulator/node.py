@@ -36,7 +36,7 @@ from pathlib import Path
 import can
 
 from drivers import protocol
-from drivers.bus import NodeBus
+from drivers.bus import FrameBus
 from drivers.protocol import NodeId
 from logs.schemas import pose_in_frame
 from logs.writer import LogWriter
@@ -70,7 +70,7 @@ class PlantNode:
         module docstring)
     """
 
-    def __init__(self, plant: Plant, bus: NodeBus, log: LogWriter, *, period_s: float,
+    def __init__(self, plant: Plant, bus: FrameBus, log: LogWriter, *, period_s: float,
                  lockstep: bool, on_start: Callable[[], None] | None = None,
                  busy_wait: bool = False) -> None:
         self.plant = plant

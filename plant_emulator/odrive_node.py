@@ -38,10 +38,10 @@ from typing import Any
 
 import can
 
-from drivers.bus import NodeBus, open_bus
+from drivers.bus import FrameBus, open_bus
 from drivers.cli import RunOptions, process_usage, update_run_json
 from drivers.errors import ConfigError, DecodeError
-from drivers.faults import FaultConfig, FaultyBus, wrap_bus
+from drivers.faults import FaultConfig, wrap_bus
 from drivers.odrive import CanSimple
 from drivers.protocol import NmtCommand, NodeId
 from drivers.robot import DriveSpec
@@ -115,7 +115,7 @@ class ODrivePlantNode:
     :param rad_per_count: wheel angle of one encoder count [rad]
     """
 
-    def __init__(self, plant: Plant, bus: NodeBus | FaultyBus, log: LogWriter,
+    def __init__(self, plant: Plant, bus: FrameBus, log: LogWriter,
                  axes: tuple[ODriveAxis, ODriveAxis], *, period_s: float,
                  rad_per_count: float) -> None:
         self.plant = plant
