@@ -10,14 +10,22 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from controller.estimator import PoseEKF
 from controller.laws import CONTROLLER_NAMES, make_controller
+from controller.laws.base import TrackingController
 from controller.node import ControllerNode, SafetyLimits, accepted_ids
-from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
+from controller.trajectories import (
+    TRAJECTORY_NAMES,
+    Trajectory,
+    check_feasible,
+    make_trajectory,
+)
 from drivers.bus import open_bus, undecodable_datagrams
 from drivers.cli import (
+    RunOptions,
     add_run_arguments,
     load_run_robot,
     parse_pose,
@@ -28,9 +36,9 @@ from drivers.cli import (
     update_run_json,
 )
 from drivers.errors import WmrError
-from drivers.faults import load_faults, wrap_bus
+from drivers.faults import FaultConfig, load_faults, wrap_bus
 from drivers.realtime import HostCpuWindow, apply_policy
-from drivers.robot import dataclass_from_mapping
+from drivers.robot import RobotDescription, dataclass_from_mapping
 from logs.writer import LogWriter
 
 
@@ -81,29 +89,60 @@ def _announce(text: str) -> None:
         print(text, file=sys.stderr)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the controller for the configured duration; return the exit status."""
-    options = resolve_run_options(args)
+@dataclass(frozen=True)
+class ControllerSetup:
+    """What the controller runs with, built from its flags and config file."""
+
+    description: RobotDescription
+    trajectory: Trajectory
+    law: TrackingController
+    estimator: PoseEKF
+    safety: SafetyLimits
+    faults: FaultConfig
+    #: asynchronous drives: the start pose (x [m], y [m], theta [rad]) in world
+    initial_pose: tuple[float, float, float] | None
+    #: the frame identifiers the controller listens to
+    accept_ids: list[int]
+
+
+def build(args: argparse.Namespace, options: RunOptions) -> ControllerSetup:
+    """Build the controller's parts, checking every flag and table they use.
+
+    ``wmr-hil run`` calls it too, so that bad input is refused before any process starts.
+
+    :raises ConfigError: naming the bad flag, table or key
+    """
     description = load_run_robot(options)
     trajectory = make_trajectory(args.trajectory or options.trajectory, description.robot,
                                  duration_s=options.duration_s,
                                  options=options.tables.get("trajectory"))
     check_feasible(trajectory, description.robot, description.drives, options.duration_s)
-    name = args.controller or options.controller
-    law = make_controller(name, description.robot, description.drives, options.period_s,
+    law = make_controller(args.controller or options.controller, description.robot,
+                          description.drives, options.period_s,
                           options.tables.get("controller"))
     estimator = PoseEKF(description.robot, description.encoder, description.gyro,
                         description.pose_sensor, options.period_s,
                         **dict(options.tables.get("estimator", {})))
-    safety = dataclass_from_mapping(SafetyLimits, options.tables.get("safety", {}), "safety")
-    faults = load_faults(options.faults, options.tables.get("faults"))
+    return ControllerSetup(
+        description=description, trajectory=trajectory, law=law, estimator=estimator,
+        safety=dataclass_from_mapping(SafetyLimits, options.tables.get("safety", {}),
+                                      "safety"),
+        faults=load_faults(options.faults, options.tables.get("faults")),
+        initial_pose=parse_pose(args.initial_pose) if args.initial_pose else None,
+        accept_ids=accepted_ids(options.drives, description))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the controller for the configured duration; return the exit status."""
+    options = resolve_run_options(args)
+    setup = build(args, options)
+    description, trajectory = setup.description, setup.trajectory
+    law, estimator = setup.law, setup.estimator
     rt_text, poller = apply_policy(options.rt, options.idle_poll)
     folder = prepare_run_folder(options.out)
-    initial_pose = parse_pose(args.initial_pose) if args.initial_pose else None
-    accept = accepted_ids(options.drives, description)
-    node_bus, choice = open_bus(args, role="controller", accept_ids=accept,
+    node_bus, choice = open_bus(args, role="controller", accept_ids=setup.accept_ids,
                                 announce=_announce)
-    bus = wrap_bus(node_bus, faults, role="controller", seed=options.seed,
+    bus = wrap_bus(node_bus, setup.faults, role="controller", seed=options.seed,
                    lockstep=options.lockstep, period_s=options.period_s)
     if options.rt:
         print(f"controller: {rt_text}", file=sys.stderr)
@@ -120,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
                        "lockstep": options.lockstep, "seed": options.seed, "rt": rt_text,
                        "drives": options.drives,
                        "bus": choice.to_dict(), "description": description.to_dict(),
-                       "faults": faults.to_dict()},
+                       "faults": setup.faults.to_dict()},
     })
     metadata = {"controller": {"law": law.name, "trajectory": trajectory.name,
                                "rate_hz": str(options.rate_hz),
@@ -131,9 +170,10 @@ def run(args: argparse.Namespace) -> int:
         with log:
             node = ControllerNode(bus, log, description, trajectory, law, estimator,
                                   period_s=options.period_s, cycles=options.cycles,
-                                  lockstep=options.lockstep, safety=safety,
+                                  lockstep=options.lockstep, safety=setup.safety,
                                   progress=_progress_printer(args.progress),
-                                  drives=options.drives, initial_pose=initial_pose)
+                                  drives=options.drives,
+                                  initial_pose=setup.initial_pose)
             if options.log_frames:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)

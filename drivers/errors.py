@@ -56,11 +56,13 @@ class WatchdogError(WmrError, TimeoutError):
     """
 
 
-#: Exit status per error class, most specific first. Usage errors follow python-can and
-#: argparse (2); run-time faults get their own codes so that scripts can tell them apart.
+#: Exit status of bad input (a usage or configuration error), as argparse's and python-can's
+USAGE_STATUS = 2
+#: Exit status per error class, most specific first. Run-time faults get their own codes so
+#: that scripts can tell them apart.
 EXIT_STATUS: tuple[tuple[type[BaseException], int], ...] = (
-    (ConfigError, 2),
-    (BusUnavailableError, 2),
+    (ConfigError, USAGE_STATUS),
+    (BusUnavailableError, USAGE_STATUS),
     (WatchdogError, 3),
     (DriverFaultError, 4),
     (FrameError, 4),

@@ -12,11 +12,15 @@ import atexit
 import gc
 import os
 import signal
+from collections.abc import Iterable
 from typing import NoReturn
 
 import psutil
 
 from drivers.errors import ConfigError
+
+_FIFO_REFUSED = ("--rt: SCHED_FIFO refused (no permission); run as root, grant CAP_SYS_NICE, "
+                 "or set an rtprio limit in /etc/security/limits.conf")
 
 
 def apply_realtime(requested: bool, cpu: int | None = None, priority: int = 50) -> str:
@@ -37,19 +41,42 @@ def apply_realtime(requested: bool, cpu: int | None = None, priority: int = 50) 
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         granted.append(f"SCHED_FIFO priority {priority}")
     except PermissionError:
-        raise ConfigError(
-            "--rt: SCHED_FIFO refused (no permission); run as root, grant CAP_SYS_NICE, "
-            "or set an rtprio limit in /etc/security/limits.conf"
-        ) from None
+        raise ConfigError(_FIFO_REFUSED) from None
     cpus = sorted(os.sched_getaffinity(0))
-    target = cpus[-1] if cpu is None else cpu
-    if target not in cpus:
-        raise ConfigError(f"--rt: CPU {target} is not available (have {cpus})")
+    target = _target_cpu(cpus, cpu)
     os.sched_setaffinity(0, {target})
     granted.append(f"pinned to CPU {target} of {len(cpus)}")
     gc.disable()
     granted.append("automatic GC off (young generation collected in idle time)")
     return "rt: " + "; ".join(granted)
+
+
+def check_realtime(cpus: Iterable[int | None], priority: int = 50) -> None:
+    """Refuse what :func:`apply_realtime` would refuse for a process on each of ``cpus``
+    (None: the last CPU), leaving this process as it is: a forked probe asks for SCHED_FIFO,
+    as privileges, rtprio limits and container policies all decide the answer.
+
+    :raises ConfigError: as :func:`apply_realtime`
+    """
+    available = sorted(os.sched_getaffinity(0))
+    for cpu in cpus:
+        _target_cpu(available, cpu)
+    pid = os.fork()
+    if pid == 0:  # the probe: nothing but the one system call
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except PermissionError:
+            os._exit(1)
+        os._exit(0)
+    if os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) != 0:
+        raise ConfigError(_FIFO_REFUSED)
+
+
+def _target_cpu(available: list[int], cpu: int | None) -> int:
+    target = available[-1] if cpu is None else cpu
+    if target not in available:
+        raise ConfigError(f"--rt: CPU {target} is not available (have {available})")
+    return target
 
 
 def apply_policy(rt: bool, idle_poll: bool, cpu: int | None = None

@@ -12,6 +12,7 @@ from typing import Any
 from drivers import protocol
 from drivers.bus import open_bus, undecodable_datagrams
 from drivers.cli import (
+    RunOptions,
     add_run_arguments,
     parse_pose,
     prepare_run_folder,
@@ -20,7 +21,7 @@ from drivers.cli import (
     run_main,
     update_run_json,
 )
-from drivers.faults import load_faults, wrap_bus
+from drivers.faults import FaultConfig, load_faults, wrap_bus
 from drivers.realtime import apply_policy
 from drivers.robot import load_robot
 from logs.writer import LogWriter
@@ -30,6 +31,7 @@ from plant_emulator.plant import Plant
 from plant_emulator.scenarios import (
     DEFAULT_INITIAL_OFFSET,
     SCENARIO_NAMES,
+    Scenario,
     initial_state,
     load_scenario,
 )
@@ -63,18 +65,30 @@ def _announce(text: str) -> None:
         print(text, file=sys.stderr)
 
 
+def build(options: RunOptions, initial_pose: str | None, start_pose: str
+          ) -> tuple[Scenario, list[float], FaultConfig]:
+    """Build the plant's scenario, initial state (as :func:`plant_emulator.scenarios.initial_state`)
+    and faults, checking every flag and table they use; the robot starts at
+    ``initial_pose``, else at the default offset from ``start_pose`` (``X,Y,THETA_DEG``).
+
+    ``wmr-hil run`` calls it too, so that bad input is refused before any process starts.
+
+    :raises ConfigError: naming the bad flag, table or key
+    """
+    robot = load_robot(options.robot)
+    scenario = load_scenario(options.scenario, robot, options.tables.get("scenario"))
+    if initial_pose:
+        state = initial_state(parse_pose(initial_pose), (0.0, 0.0, 0.0), scenario.truth.robot)
+    else:
+        state = initial_state(parse_pose(start_pose, "--start-pose"), DEFAULT_INITIAL_OFFSET,
+                              scenario.truth.robot)
+    return scenario, state, load_faults(options.faults, options.tables.get("faults"))
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the plant emulator until interrupted; return the exit status."""
     options = resolve_run_options(args)
-    robot = load_robot(options.robot)
-    scenario = load_scenario(options.scenario, robot, options.tables.get("scenario"))
-    if args.initial_pose:
-        x, y, theta = parse_pose(args.initial_pose)
-        state = initial_state((x, y, theta), (0.0, 0.0, 0.0), scenario.truth.robot)
-    else:
-        start = parse_pose(args.start_pose, "--start-pose")
-        state = initial_state(start, DEFAULT_INITIAL_OFFSET, scenario.truth.robot)
-    faults = load_faults(options.faults, options.tables.get("faults"))
+    scenario, state, faults = build(options, args.initial_pose, args.start_pose)
     rt_text, poller = apply_policy(options.rt, options.idle_poll, cpu=0)
     folder = prepare_run_folder(options.out)
     plant = Plant(scenario, state, options.period_s, options.seed, faults=faults.devices)

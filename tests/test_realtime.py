@@ -1,10 +1,11 @@
-"""Tests of drivers/realtime.py: the duration histogram, the host CPU window and the idle
-poller (``--rt`` end to end is in test_run)."""
+"""Tests of drivers/realtime.py: the duration histogram, the host CPU window, the idle
+poller and the ``--rt`` permission check (``--rt`` end to end is in test_run)."""
 
 from __future__ import annotations
 
 import math
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -17,7 +18,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers.realtime import DurationHistogram, HostCpuWindow
+from drivers.errors import ConfigError
+from drivers.realtime import DurationHistogram, HostCpuWindow, check_realtime
 from tests.conftest import process_ended, process_stat
 
 
@@ -114,3 +116,31 @@ def test_idle_poller_waits_then_spins_at_sched_idle_on_its_cpu_and_ends_with_its
         parent.send_signal(signal.SIGKILL)
         parent.wait()
     assert _wait_ended(pid, 5.0), "the poller outlived its parent"
+
+
+def test_check_realtime_leaves_the_caller_as_it_was_and_refuses_a_missing_cpu() -> None:
+    before = os.sched_getscheduler(0), os.sched_getaffinity(0)
+    try:
+        check_realtime((0, None))
+    except ConfigError:
+        pytest.skip("SCHED_FIFO is not permitted here")
+    assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == before
+    with pytest.raises(ConfigError, match=r"CPU 4096 is not available"):
+        check_realtime((4096,))
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to become an unprivileged user")
+def test_check_realtime_refuses_a_user_without_rt_permission() -> None:
+    pid = os.fork()
+    if pid == 0:  # as nobody, with no rtprio limit: SCHED_FIFO is refused
+        status = 1
+        try:
+            resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+            os.setgid(65534)
+            os.setuid(65534)
+            check_realtime((None,))
+        except ConfigError as error:
+            status = 0 if "SCHED_FIFO refused" in str(error) else 2
+        finally:
+            os._exit(status)
+    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0

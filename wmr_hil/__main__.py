@@ -21,23 +21,23 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from controller.__main__ import build as build_controller
 from controller.laws import CONTROLLER_NAMES
-from controller.node import SafetyLimits
-from controller.trajectories import TRAJECTORY_NAMES, check_feasible, make_trajectory
+from controller.trajectories import TRAJECTORY_NAMES
 from drivers.bus import resolve_bus
 from drivers.cli import (
     add_run_arguments,
-    load_run_robot,
     parse_pose,
     prepare_run_folder,
     resolve_run_options,
     run_main,
     update_run_json,
 )
-from drivers.errors import DriverFaultError
+from drivers.errors import USAGE_STATUS, DriverFaultError
 from drivers.motor import driver_class
-from drivers.robot import dataclass_from_mapping
+from drivers.realtime import check_realtime
 from logs.summary import format_summary_table, summarize_run
+from plant_emulator.__main__ import build as build_plant
 from plant_emulator.scenarios import DEFAULT_INITIAL_OFFSET
 
 #: how long a child gets to finish after SIGTERM before it is killed [s]
@@ -72,13 +72,14 @@ def _free_udp_port() -> int:
 
 #: run flags passed on to both children as given: (namespace attribute, flag)
 _VALUE_FLAGS = (("interface", "--interface"), ("channel", "--channel"),
-                ("bitrate", "--bitrate"), ("config", "--config"), ("robot", "--robot"),
+                ("bitrate", "--bitrate"), ("data_bitrate", "--data-bitrate"),
+                ("config", "--config"), ("robot", "--robot"),
                 ("duration", "--duration"), ("rate", "--rate"), ("seed", "--seed"),
                 ("faults", "--faults"), ("drives", "--drives"),
                 ("odrive_protocol", "--odrive-protocol"),
                 ("odrive_encoder_rate_ms", "--odrive-encoder-rate-ms"))
-_SWITCHES = (("lockstep", "--lockstep"), ("log_frames", "--log-frames"), ("rt", "--rt"),
-             ("idle_poll", "--idle-poll"))
+_SWITCHES = (("fd", "--fd"), ("lockstep", "--lockstep"), ("log_frames", "--log-frames"),
+             ("rt", "--rt"), ("idle_poll", "--idle-poll"))
 
 
 def _child_args(args: argparse.Namespace, folder: Path, bus_kwargs: dict[str, Any]
@@ -90,6 +91,9 @@ def _child_args(args: argparse.Namespace, folder: Path, bus_kwargs: dict[str, An
         if value is not None:
             out.append(f"{flag}={value}")
     out += [flag for attribute, flag in _SWITCHES if getattr(args, attribute, None)]
+    timing = getattr(args, "timing", None)  # python-can's BitTiming(Fd), a mapping
+    if timing is not None:
+        out += ["--timing", *(f"{key}={value}" for key, value in timing.items())]
     out += ["--out", str(folder)]
     if bus_kwargs:
         out += ["--bus-kwargs", *(f"{k}={v}" for k, v in sorted(bus_kwargs.items()))]
@@ -145,28 +149,28 @@ def _stop(proc: subprocess.Popen[bytes], sig: int) -> None:
 def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """Run both processes; return the exit status."""
     options = resolve_run_options(args)
-    description = load_run_robot(options)
-    trajectory = make_trajectory(args.trajectory or options.trajectory, description.robot,
-                                 duration_s=options.duration_s,
-                                 options=options.tables.get("trajectory"))
-    check_feasible(trajectory, description.robot, description.drives, options.duration_s)
-    dataclass_from_mapping(SafetyLimits, options.tables.get("safety", {}), "safety")
+    # both children's parts are built here first, so that bad input is refused before either
+    # starts (and no run folder is made for it)
+    trajectory = build_controller(args, options).trajectory
+    x, y, theta = trajectory.start_pose()
+    start_pose = f"{x!r},{y!r},{math.degrees(theta)!r}"
+    build_plant(options, args.initial_pose, start_pose)
+    if options.rt:
+        check_realtime((0, None))  # the plant's CPU and the controller's
     drives = driver_class(options.drives)
-    drives.frame_ids(description)  # refuses node ids that collide with native frames
     choice = resolve_bus(args)
     bus_kwargs = dict(getattr(args, "bus_kwargs", {}) or {})
     if choice.interface == "udp_multicast" and "port" not in bus_kwargs:
         bus_kwargs["port"] = _free_udp_port()
     folder = prepare_run_folder(options.out)
     common = _child_args(args, folder, bus_kwargs)
-    x, y, theta = trajectory.start_pose()
     plant_cmd = [sys.executable, "-m", "plant_emulator", *common]
     if args.scenario:
         plant_cmd += ["--scenario", args.scenario]
     if args.initial_pose:
         plant_cmd += [f"--initial-pose={args.initial_pose}"]
     else:
-        plant_cmd += [f"--start-pose={x!r},{y!r},{math.degrees(theta)!r}"]
+        plant_cmd += [f"--start-pose={start_pose}"]
     ctrl_cmd = [sys.executable, "-m", "controller", *common, "--progress", "jsonl"]
     if args.trajectory:
         ctrl_cmd += ["--trajectory", args.trajectory]
@@ -243,6 +247,8 @@ def _supervise(plant: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
                 break
             if plant.poll() is not None:
                 _stop(ctrl, signal.SIGTERM)
+                if plant.returncode == USAGE_STATUS:  # it said why, in one line
+                    return USAGE_STATUS
                 raise DriverFaultError(f"the plant emulator (pid {plant.pid}) exited with "
                                        f"{_signal_name(plant.returncode)} during the run; "
                                        "controller stopped")
@@ -264,8 +270,9 @@ def _supervise(plant: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
             raise DriverFaultError(f"the controller (pid {ctrl.pid}) exited with "
                                    f"{_signal_name(ctrl.returncode)} during the run; "
                                    "plant emulator stopped")
-        print(f"wmr-hil: controller exited with status {ctrl.returncode}; plant emulator "
-              "stopped", file=sys.stderr)
+        if ctrl.returncode != USAGE_STATUS:  # that one said why, in one line
+            print(f"wmr-hil: controller exited with status {ctrl.returncode}; plant "
+                  "emulator stopped", file=sys.stderr)
         return ctrl.returncode
     return 0
 
