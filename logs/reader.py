@@ -294,14 +294,20 @@ def read_topic_tables(path: str | os.PathLike[str], topics: Iterable[str]
     return {topic: _table(path, topic, rows[topic], log_times[topic]) for topic in wanted}
 
 
+def empty_topic_table(topic: str) -> dict[str, np.ndarray]:
+    """The columns of a contract topic (:data:`logs.schemas.TOPICS`) with no message: empty
+    float columns for its schema's fields, as :func:`read_topic_table` gives."""
+    fields = SCHEMAS[TOPICS[topic].schema_name].definition["properties"]
+    return {LOG_TIME_COLUMN: np.empty(0, dtype=np.int64),
+            **{name: np.empty(0) for name in fields}}
+
+
 def _table(path: str | os.PathLike[str], topic: str, rows: list[dict[str, Any]],
            log_times: list[int]) -> dict[str, np.ndarray]:
     if not rows:
         if topic not in TOPICS:
             raise LogFileError(f'Log file "{path}" has no messages on topic "{topic}"')
-        fields = SCHEMAS[TOPICS[topic].schema_name].definition["properties"]
-        return {LOG_TIME_COLUMN: np.empty(0, dtype=np.int64),
-                **{name: np.empty(0) for name in fields}}
+        return empty_topic_table(topic)
     names = list(dict.fromkeys(name for row in rows for name in row))
     number_fields, number_maps = _number_fields(topic)
     table = {LOG_TIME_COLUMN: np.array(log_times, dtype=np.int64)}

@@ -70,16 +70,25 @@ def _new_figure(rows: int = 1, cols: int = 1, height: float = 3.2) -> tuple[Figu
     return figure, list(figure.subplots(rows, cols, squeeze=False).flat)
 
 
+def _no_tracking(run: RunLogs) -> NoData:
+    pose = "/plant/truth" if run.has_truth else "a valid /estimator/state"
+    return NoData(f"no cycle has both {pose} and /control/reference")
+
+
 def _draw_xy(run: RunLogs) -> Figure:
     err = tracking_errors(run)
     if not err["t"].size:
-        raise NoData("no cycle has both /plant/truth and /control/reference")
-    est = estimator_errors(run)
+        raise _no_tracking(run)
     figure, (ax,) = _new_figure(height=6.0)
     ax.plot(err["x_r"], err["y_r"], "--", color="0.4", label="reference")
-    ax.plot(err["x"], err["y"], color="C0", label="truth")
-    ax.plot(est["x"], est["y"], color="C1", linewidth=0.8, label="estimate (EKF)")
-    ax.plot(err["x"][:1], err["y"][:1], "o", color="C0", label="start")
+    if run.has_truth:
+        est = estimator_errors(run)
+        ax.plot(err["x"], err["y"], color="C0", label="truth")
+        ax.plot(est["x"], est["y"], color="C1", linewidth=0.8, label="estimate (EKF)")
+        ax.plot(err["x"][:1], err["y"][:1], "o", color="C0", label="start")
+    else:
+        ax.plot(err["x"], err["y"], color="C1", label="estimate (EKF; no plant.mcap)")
+        ax.plot(err["x"][:1], err["y"][:1], "o", color="C1", label="start")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -92,8 +101,10 @@ def _draw_xy(run: RunLogs) -> Figure:
 def _draw_tracking_error(run: RunLogs) -> Figure:
     err = tracking_errors(run)
     if not err["t"].size:
-        raise NoData("no cycle has both /plant/truth and /control/reference")
+        raise _no_tracking(run)
     figure, (position, heading) = _new_figure(2, height=2.6)
+    if not run.has_truth:
+        position.set_title("of the EKF estimate (no plant.mcap)")
     position.plot(err["t"], 1e3 * err["position_m"], color="C0")
     position.axhline(1e3 * SETTLE_BAND_M, color="C3", linestyle=":",
                      label=f"settling band {1e3 * SETTLE_BAND_M:.0f} mm")
@@ -200,6 +211,8 @@ def _draw_chi2(ax: Any, t: np.ndarray, values: np.ndarray, dof: int, label: str)
 
 
 def _draw_nees(run: RunLogs) -> Figure:
+    if not run.has_truth:
+        raise NoData("no truth to check the estimate against (no plant.mcap)")
     est = estimator_errors(run)
     finite = np.isfinite(est["nees"])
     if not finite.any():
@@ -229,9 +242,10 @@ def _draw_nis(run: RunLogs) -> Figure:
 
 
 def true_parameters(run: RunLogs) -> dict[str, float]:
-    """The plant's true a1 [kg], a2 [kg m], a3 [kg m²] from ``run.json``'s ``robot``."""
+    """The plant's true a1 [kg], a2 [kg m], a3 [kg m²] from ``run.json``'s ``robot`` ({}
+    without a plant emulator)."""
     if "robot" not in run.run_json:
-        raise NoData("run.json has no robot parameters")
+        return {}
     robot = dataclass_from_mapping(RobotParams, run.run_json["robot"], "robot")
     return {"a_hat1": robot.a1, "a_hat2": robot.a2, "a_hat3": robot.a3}
 
@@ -249,8 +263,9 @@ def _draw_adaptive(run: RunLogs) -> Figure:
         label = f"a{name[-1]}"
         ax.plot(internal["t"], internal[f"diagnostics.{name}"], color="C0",
                 label=f"estimate {label}")
-        ax.axhline(truth[name], color="C3", linestyle="--",
-                   label=f"true {label} = {truth[name]:.3g} {units[name]}")
+        if name in truth:
+            ax.axhline(truth[name], color="C3", linestyle="--",
+                       label=f"true {label} = {truth[name]:.3g} {units[name]}")
         ax.set_ylabel(f"{label} [{units[name]}]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize="small")
@@ -263,7 +278,8 @@ FIGURES: tuple[FigureSpec, ...] = (
     FigureSpec("xy.png", "XY paths", "reference, true and estimated axle midpoint in world",
                _draw_xy),
     FigureSpec("tracking_error.png", "Tracking error",
-               "position and heading error of the truth against the reference vs time",
+               "position and heading error of the truth (without plant.mcap: of the "
+               "estimate) against the reference vs time",
                _draw_tracking_error),
     FigureSpec("torques.png", "Torques",
                "torques of the control law, sent and applied, with the drive limit",

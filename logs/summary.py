@@ -4,7 +4,9 @@ Tracking error is that of the axle midpoint: the truth's midpoint of the wheel c
 (x1, y1), (x2, y2) (``/plant/truth``, plant.mcap) against the reference midpoint
 (x_mr, y_mr) (``/control/reference``, controller.mcap), joined on ``seq`` (on log time,
 interpolating the truth, for asynchronous drives such as ODrives); heading error is
-θ − θr wrapped to [−π, π). Figures after ``window_start_s`` are the steady state. Timing comes
+θ − θr wrapped to [−π, π). A run on real drives has no plant.mcap: its tracking error is
+that of the EKF's estimate (``/estimator/state``), and the estimator has no truth to be
+checked against (``tracking.pose`` says which). Figures after ``window_start_s`` are the steady state. Timing comes
 from ``/control/cycle``, the host's busy and stolen CPU time over the loop from ``run.json``
 (``controller_stats.host_cpu``); the estimator is the EKF posterior (``/estimator/state``)
 against the truth, and its gate from ``/estimator/innovation``. Faults are the
@@ -27,7 +29,7 @@ import numpy as np
 
 from drivers import protocol
 from drivers.errors import ConfigError
-from logs.reader import LogFileError, read_messages, read_topic_table
+from logs.reader import LogFileError, empty_topic_table, read_messages, read_topic_table
 from logs.schemas import LogLevel
 
 #: error band for the settling time [m]
@@ -125,11 +127,22 @@ class RunLogs:
         """Path of ``process``'s log (``"plant"`` or ``"controller"``)."""
         return self.folder / LOG_FILES[process]
 
+    @property
+    def has_truth(self) -> bool:
+        """Whether the run has the plant emulator's log (not a run on real drives)."""
+        return self.path("plant").exists()
+
     def table(self, process: str, topic: str) -> Table:
-        """``topic`` of ``process``'s log as columns (:func:`logs.reader.read_topic_table`)."""
+        """``topic`` of ``process``'s log as columns (:func:`logs.reader.read_topic_table`);
+        without plant.mcap, the plant's topics have no rows.
+
+        :raises LogFileError: for a missing controller.mcap, or an unreadable log
+        """
         key = (process, topic)
         if key not in self._tables:
-            self._tables[key] = read_topic_table(self.path(process), topic)
+            self._tables[key] = (empty_topic_table(topic)
+                                 if process == "plant" and not self.has_truth
+                                 else read_topic_table(self.path(process), topic))
         return self._tables[key]
 
     @property
@@ -230,6 +243,9 @@ def _truth_midpoint(run: RunLogs, other: Table) -> tuple[np.ndarray, Table]:
     time it handled them). With asynchronous drives (no common ``seq``), the log time.
     """
     truth = run.table("plant", "/plant/truth")
+    if not truth["t"].size:
+        empty = np.empty(0)
+        return np.empty(0, dtype=np.int64), {"x": empty, "y": empty, "theta": empty}
     xm = 0.5 * (truth["x1"] + truth["x2"])
     ym = 0.5 * (truth["y1"] + truth["y2"])
     if run.synchronous:
@@ -242,8 +258,7 @@ def _truth_midpoint(run: RunLogs, other: Table) -> tuple[np.ndarray, Table]:
         t_other = other["log_time_ns"].astype(float)
     order = np.argsort(t_truth, kind="stable")
     t_truth = t_truth[order]
-    inside = (t_other >= t_truth[0]) & (t_other <= t_truth[-1]) if t_truth.size else \
-        np.zeros(t_other.shape, bool)
+    inside = (t_other >= t_truth[0]) & (t_other <= t_truth[-1])
     i_other = np.flatnonzero(inside)
     at = t_other[i_other]
     theta = np.unwrap(truth["theta1"][order])
@@ -252,19 +267,31 @@ def _truth_midpoint(run: RunLogs, other: Table) -> tuple[np.ndarray, Table]:
                      "theta": np.interp(at, t_truth, theta)}
 
 
+def _estimated_pose(run: RunLogs, other: Table) -> tuple[np.ndarray, Table]:
+    """The EKF's pose at the rows of ``other`` (a per-cycle controller topic), joined on
+    ``seq``: the indices of the rows of ``other`` with a valid estimate, and ``x``, ``y`` [m],
+    ``theta`` [rad] there."""
+    est = run.table("controller", "/estimator/state")
+    valid = est["valid"].astype(bool)
+    seqs = est["seq"][valid]
+    i_other = np.flatnonzero(np.isin(other["seq"], seqs))
+    at = np.searchsorted(seqs, other["seq"][i_other])
+    return i_other, {name: est[name][valid][at] for name in ("x", "y", "theta")}
+
+
 def tracking_errors(run: str | Path | RunLogs) -> Table:
-    """Tracking errors per joined cycle.
+    """Tracking errors per joined cycle, of the truth (of the estimate without plant.mcap).
 
     Returns
     -------
     dict of str to numpy.ndarray, each shape (n,)
-        ``seq``; ``t`` [s]; the truth's axle midpoint ``x``, ``y`` [m] and heading
-        ``theta`` [rad]; the reference's ``x_r``, ``y_r`` [m], ``theta_r`` [rad];
+        ``seq``; ``t`` [s]; the truth's (estimate's) axle midpoint ``x``, ``y`` [m] and
+        heading ``theta`` [rad]; the reference's ``x_r``, ``y_r`` [m], ``theta_r`` [rad];
         ``position_m`` (distance of the midpoints) and ``heading_rad`` (θ − θr, wrapped).
     """
     run = _as_run(run)
     ref = run.table("controller", "/control/reference")
-    i_ref, pose = _truth_midpoint(run, ref)
+    i_ref, pose = (_truth_midpoint if run.has_truth else _estimated_pose)(run, ref)
     x, y, theta = pose["x"], pose["y"], pose["theta"]
     x_r, y_r, theta_r = ref["x_mr"][i_ref], ref["y_mr"][i_ref], ref["theta_r"][i_ref]
     return {"seq": ref["seq"][i_ref], "t": ref["t"][i_ref], "x": x, "y": y, "theta": theta,
@@ -274,7 +301,8 @@ def tracking_errors(run: str | Path | RunLogs) -> Table:
 
 
 def estimator_errors(run: str | Path | RunLogs) -> Table:
-    """EKF errors against the truth per joined cycle where the filter is initialised.
+    """EKF errors against the truth per joined cycle where the filter is initialised (no
+    rows without plant.mcap).
 
     Returns
     -------
@@ -406,6 +434,7 @@ def summarize_run(folder: str | Path | RunLogs,
         "settle_time_s": settle_time(t, err["position_m"]),
         "window_start_s": window_start_s,
         "cycles_joined": int(err["seq"].size),
+        "pose": "truth" if run.has_truth else "estimate",
     }
     cycle = run.table("controller", "/control/cycle")
     lateness = cycle["lateness_us"]
@@ -518,7 +547,9 @@ def format_summary_table(summary: Mapping[str, Any]) -> str:
     rejected = {f"{process} {reason}": count
                 for process, reasons in fa["rejected_frames"].items()
                 for reason, count in reasons.items()}
-    tracking = (f"RMS position {_fmt(tr['rms_position_m'], 1000)} mm, max "
+    estimated = tr.get("pose") == "estimate"  # a run on real drives: no plant.mcap
+    tracking = (("of the EKF estimate (no plant.mcap): " if estimated else "")
+                + f"RMS position {_fmt(tr['rms_position_m'], 1000)} mm, max "
                 f"{_fmt(tr['max_position_m'], 1000)} mm, RMS heading "
                 f"{_fmt(tr['rms_heading_deg'], 1, '.3f')} deg (t >= "
                 f"{tr['window_start_s']:.1f} s); settled at {_fmt(tr['settle_time_s'])} s")
@@ -529,16 +560,17 @@ def format_summary_table(summary: Mapping[str, Any]) -> str:
               f"{_fmt(ti['latency_p99_us'], 1, '.0f')} us; host CPU busy "
               f"{_fmt(ti['host_cpu_busy_share'], 100, '.0f')} %, stolen "
               f"{_fmt(ti['host_cpu_steal_share'], 100, '.1f')} %")
+    gate = (f"{es['rejected']} updates gated out" if es["sensors"] or es["nees_mean"] is None
+            else "odometry only (no gyro or pose-fix updates)")
+    estimator = (f"no truth to check it against (no plant.mcap); {gate}" if estimated else
+                 f"RMS position {_fmt(es['rms_position_m'], 1000)} mm, NEES mean "
+                 f"{_fmt(es['nees_mean'])}, {gate}")
     rows = [
         ("tracking", tracking),
         ("timing", timing),
         ("deadlines", (f"{ti['deadline_misses']} misses in {ti['cycles']} cycles "
                        f"({ti['skipped_slots']} slots skipped)")),
-        ("estimator", (f"RMS position {_fmt(es['rms_position_m'], 1000)} mm, NEES mean "
-                       f"{_fmt(es['nees_mean'])}, " + (
-                           f"{es['rejected']} updates gated out" if es["sensors"]
-                           or es["nees_mean"] is None else
-                           "odometry only (no gyro or pose-fix updates)"))),
+        ("estimator", estimator),
         ("bus load", (f"{_fmt(ti['bus_load_1mbit'], 100, '.0f')} % of 1 Mbit/s, "
                       f"{_fmt(ti['bus_load_500k'], 100, '.0f')} % of 500 kbit/s")),
         ("faults", (f"{fa['warnings']} warnings, {fa['errors']} errors; rejected frames: "

@@ -135,6 +135,48 @@ def test_summary_json_agrees_with_figures_recomputed_from_raw_messages(
     assert [(e["process"], e["message"]) for e in summary["faults"]["events"]] == events
 
 
+def _controller_only(run_folder: Path, folder: Path) -> Path:
+    """``run_folder`` as a run on real drives would leave it: no plant.mcap, no plant keys."""
+    folder.mkdir()
+    shutil.copy(run_folder / "controller.mcap", folder)
+    run_json = json.loads((run_folder / "run.json").read_text())
+    for key in ("robot", "plant", "plant_stats", "plant_log_sink"):
+        run_json.pop(key, None)
+    (folder / "run.json").write_text(json.dumps(run_json))
+    return folder
+
+
+def test_a_run_without_plant_log_tracks_the_estimate_and_has_no_estimator_truth(
+        run_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = _controller_only(run_folder, tmp_path / "real-drives")
+    status, out, _ = wmr_logs(capsys, "summary", folder, "--json")
+    assert status == 0
+    summary = json.loads(out)
+    est = _by_seq(folder / "controller.mcap", "/estimator/state")
+    ref = _by_seq(folder / "controller.mcap", "/control/reference")
+    seqs = sorted(k for k in ref.keys() & est.keys() if est[k]["valid"])
+    t = np.array([ref[k]["t"] for k in seqs])
+    position = np.array([math.hypot(est[k]["x"] - ref[k]["x_mr"], est[k]["y"] - ref[k]["y_mr"])
+                         for k in seqs])
+    steady = t >= summary["tracking"]["window_start_s"]
+    assert summary["tracking"]["pose"] == "estimate"
+    assert summary["tracking"]["cycles_joined"] == len(seqs) > 0
+    assert summary["tracking"]["rms_position_m"] == pytest.approx(
+        np.sqrt(np.mean(position[steady]**2)))
+    assert summary["estimator"]["rms_position_m"] is None
+    assert summary["estimator"]["nees_mean"] is None
+    assert summary["estimator"]["sensors"]["gyro"]["updates"] > 0  # the gate still counts
+    assert summary["timing"]["cycles"] == DURATION_S * 1000
+    status, out, _ = wmr_logs(capsys, "summary", folder)
+    assert "of the EKF estimate (no plant.mcap)" in out and "no truth" in out
+
+    status, out, err = wmr_logs(capsys, "report", folder)
+    assert status == 0, err
+    drawn = {path.name for path in (folder / "report").glob("*.png")}
+    assert {"xy.png", "tracking_error.png", "torques.png", "nis.png", "adaptive.png"} <= drawn
+    assert "nees.png" not in drawn and "no plant.mcap" in out
+
+
 def _write_synthetic_run(folder: Path, cycles: int = 20, frames: bool = False,
                          stalled: range = range(0), estimates: bool = False) -> None:
     """A tiny run folder: straight-line truth 1 cm off the reference, two faults, rejections.
