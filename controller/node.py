@@ -75,6 +75,10 @@ FIX_BUDGET_S = 50e-6
 #: one, dead-reckoned at its rate, for up to this long; after that the cycle commands zero
 #: torque until the frames return (the sensor watchdog ends the run at sensor_timeout_s) [s]
 HOLD_S = 0.01
+#: synchronous drives: the sensor watchdog needs this many cycles in a row without encoder
+#: frames, besides its time, so that a stall of the loop itself (its slots skipped, the
+#: sensors not asked) followed by one late answer does not pass for silent sensors
+WATCHDOG_MIN_CYCLES = 3
 #: the log sink writes the Foxglove poses and /tf of every this many cycles (the per-cycle
 #: topics have all)
 FOXGLOVE_EVERY = 10
@@ -212,6 +216,8 @@ class ControllerNode:
         self.running = False
         self.estop_seen = False
         self._last_enc_seq = 0
+        #: cycles in a row without both encoder frames (synchronous drives)
+        self._silent_cycles = 0
         #: synchronous drives: the last sample of each wheel (see HOLD_S)
         self._held: tuple[WheelSample | None, WheelSample | None] = (None, None)
         self._hold_cycles = max(1, round(HOLD_S / period_s))
@@ -617,13 +623,15 @@ class ControllerNode:
         if self.synchronous:
             if wheels[0] is None or wheels[1] is None:
                 self.stats.missing_sensor_cycles += 1
+                self._silent_cycles += 1
                 silent_s = (k - self._last_enc_seq) * self.period_s
-                if silent_s >= limit:
+                if silent_s >= limit and self._silent_cycles >= WATCHDOG_MIN_CYCLES:
                     self.safe_stop("sensor watchdog", estop=EstopReason.SENSOR_WATCHDOG)
                     raise WatchdogError(f"sensor watchdog: no encoder frames for {silent_s:.3f}"
                                         f" s (cycles {self._last_enc_seq + 1}..{k})")
             else:
                 self._last_enc_seq = k
+                self._silent_cycles = 0
         elif sample_age_s > self.stale_sample_s:
             self.stats.missing_sensor_cycles += 1
             if sample_age_s >= limit:
