@@ -14,9 +14,9 @@ import json
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 import jsonschema
 import numpy as np
@@ -37,6 +37,12 @@ _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4
 
 #: Extra column :func:`read_topic_table` adds: each message's log time [ns].
 LOG_TIME_COLUMN = "log_time_ns"
+#: A reader's progress callback: the share of the file read (0..1)
+Progress = Callable[[float], None]
+#: messages read between two progress calls
+PROGRESS_EVERY = 4096
+
+T = TypeVar("T")
 
 
 class LogFileError(WmrError, OSError):
@@ -83,12 +89,14 @@ def _damaged(path: str | os.PathLike[str], error: Exception) -> LogFileError:
 _READ_ERRORS = (McapError, ValueError, struct.error, zlib.error, RuntimeError, KeyError)
 
 
-def iter_linear_records(path: str | os.PathLike[str]) -> Iterator[McapRecord]:
+def iter_linear_records(path: str | os.PathLike[str], progress: Progress | None = None
+                        ) -> Iterator[McapRecord]:
     """Yield every record of a file in file order, records inside chunks expanded.
 
     Reads linearly, as a non-seeking reader does, validating chunk CRCs (and the data
     section CRC when the file is finished). A record torn at the end of the file, as a
-    killed writer leaves it, ends the iteration without error.
+    killed writer leaves it, ends the iteration without error. ``progress`` as in
+    :func:`read_messages`.
 
     Raises
     ------
@@ -102,14 +110,32 @@ def iter_linear_records(path: str | os.PathLike[str]) -> Iterator[McapRecord]:
         except (EndOfFile, *_READ_ERRORS) as error:
             raise _damaged(path, error) from None
         yield first
+        size = max(1, os.fstat(stream.fileno()).st_size)
         try:
-            yield from records
+            yield from _reporting(records, lambda _: stream.tell() / size, progress)
         except EndOfFile:
             return
         except _READ_ERRORS as error:
             if _torn_at_end(stream):
                 return
             raise _damaged(path, error) from None
+
+
+def _reporting(items: Iterator[T], share: Callable[[int], float], progress: Progress | None
+               ) -> Iterator[T]:
+    """``items``, with ``progress`` told ``share(items so far)`` (0..1) every
+    :data:`PROGRESS_EVERY` items and 1.0 once the reading ends (at the end, a torn record,
+    or an error)."""
+    if progress is None:
+        yield from items
+        return
+    try:
+        for count, item in enumerate(items):
+            if count % PROGRESS_EVERY == 0:
+                progress(min(1.0, share(count)))
+            yield item
+    finally:
+        progress(1.0)
 
 
 def _torn_at_end(stream: Any) -> bool:
@@ -122,9 +148,11 @@ def _torn_at_end(stream: Any) -> bool:
 
 
 def _raw_messages(
-    path: str | os.PathLike[str], topics: Iterable[str] | None
+    path: str | os.PathLike[str], topics: Iterable[str] | None,
+    progress: Progress | None = None,
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Yield the messages of ``path`` in file order, errors as :class:`LogFileError`."""
+    """Yield the messages of ``path`` in file order, errors as :class:`LogFileError`;
+    ``progress`` gets the share of the file read now and then, and 1.0 at the end."""
     wanted = None if topics is None else list(topics)
     with _open(path) as stream:
         finished = _is_finished(stream)
@@ -134,7 +162,17 @@ def _raw_messages(
         try:
             reader = (SeekingReader(stream, validate_crcs=True) if finished
                       else NonSeekingReader(stream, validate_crcs=True))
-            yield from reader.iter_messages(wanted, log_time_order=False)
+            messages = reader.iter_messages(wanted, log_time_order=False)
+            if progress is not None and isinstance(reader, SeekingReader):
+                # it reads the chunks by seeking: the share is that of the messages
+                summary = reader.get_summary()
+                total = 0 if summary is None or summary.statistics is None else sum(
+                    count for ident, count in summary.statistics.channel_message_counts.items()
+                    if wanted is None or summary.channels[ident].topic in wanted)
+                yield from _reporting(messages, lambda count: count / max(1, total), progress)
+            else:
+                size = max(1, os.fstat(stream.fileno()).st_size)
+                yield from _reporting(messages, lambda _: stream.tell() / size, progress)
         except EndOfFile:
             if finished:
                 raise LogFileError(f'Log file "{path}" is damaged: a record is truncated'
@@ -155,7 +193,8 @@ def _decode(path: str | os.PathLike[str], channel: Channel, message: Message) ->
 
 
 def read_messages(
-    path: str | os.PathLike[str], topics: Iterable[str] | None = None
+    path: str | os.PathLike[str], topics: Iterable[str] | None = None,
+    progress: Progress | None = None,
 ) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """Yield ``(topic, log_time_ns, message)`` for each message, in the order written.
 
@@ -165,6 +204,9 @@ def read_messages(
         An MCAP file written by :class:`logs.writer.LogWriter`, finished or not.
     topics : iterable of str, optional
         Only these topics (all when omitted).
+    progress : callable, optional
+        Called with the share of the file read (0..1) every few thousand messages, and
+        with 1.0 at the end.
 
     Raises
     ------
@@ -172,7 +214,7 @@ def read_messages(
         If the file is missing, not MCAP, fails a CRC check or holds a message that is not
         JSON. For an unfinished file, only the complete chunks are read.
     """
-    for _, channel, message in _raw_messages(path, topics):
+    for _, channel, message in _raw_messages(path, topics, progress):
         yield channel.topic, message.log_time, _decode(path, channel, message)
 
 
@@ -274,9 +316,10 @@ def read_topic_table(path: str | os.PathLike[str], topic: str) -> dict[str, np.n
     return read_topic_tables(path, [topic])[topic]
 
 
-def read_topic_tables(path: str | os.PathLike[str], topics: Iterable[str]
-                      ) -> dict[str, dict[str, np.ndarray]]:
-    """Return several topics as :func:`read_topic_table` does, in one pass over the file.
+def read_topic_tables(path: str | os.PathLike[str], topics: Iterable[str],
+                      progress: Progress | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Return several topics as :func:`read_topic_table` does, in one pass over the file
+    (``progress`` as in :func:`read_messages`).
 
     Raises
     ------
@@ -286,7 +329,7 @@ def read_topic_tables(path: str | os.PathLike[str], topics: Iterable[str]
     wanted = list(dict.fromkeys(topics))
     rows: dict[str, list[dict[str, Any]]] = {topic: [] for topic in wanted}
     log_times: dict[str, list[int]] = {topic: [] for topic in wanted}
-    for topic, log_time, message in read_messages(path, wanted):
+    for topic, log_time, message in read_messages(path, wanted, progress):
         row: dict[str, Any] = {}
         _flatten(message, "", row)
         rows[topic].append(row)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,13 +29,19 @@ import numpy as np
 
 from drivers import protocol
 from drivers.errors import ConfigError
-from logs.reader import LogFileError, empty_topic_table, read_messages, read_topic_table
+from logs.reader import LOG_TIME_COLUMN, LogFileError, empty_topic_table, read_topic_tables
 from logs.schemas import LogLevel
 
 #: error band for the settling time [m]
 SETTLE_BAND_M = 0.05
 #: log files of a run folder, by process
 LOG_FILES = {"plant": "plant.mcap", "controller": "controller.mcap"}
+#: the topics :func:`summarize_run` reads, by process
+SUMMARY_TOPICS = {
+    "controller": ("/control/reference", "/control/cycle", "/estimator/state",
+                   "/estimator/innovation", "/events", "/bus/rejections"),
+    "plant": ("/plant/truth", "/events", "/bus/rejections"),
+}
 #: probability mass of the consistency bands of NEES and NIS [-]
 CONSISTENCY_LEVEL = 0.95
 
@@ -105,8 +111,11 @@ class RunLogs:
         If ``run.json`` exists but is not a JSON object.
     """
 
-    def __init__(self, folder: str | Path) -> None:
+    def __init__(self, folder: str | Path,
+                 progress: Callable[[str, float], None] | None = None) -> None:
         self.folder = Path(folder)
+        #: called with a log's file name and the share of it read (0..1) while it is read
+        self.progress = progress
         if not self.folder.exists():
             raise ConfigError(f'Run folder "{folder}" does not exist')
         if not self.folder.is_dir():
@@ -138,12 +147,25 @@ class RunLogs:
 
         :raises LogFileError: for a missing controller.mcap, or an unreadable log
         """
-        key = (process, topic)
-        if key not in self._tables:
-            self._tables[key] = (empty_topic_table(topic)
-                                 if process == "plant" and not self.has_truth
-                                 else read_topic_table(self.path(process), topic))
-        return self._tables[key]
+        self.prefetch(process, [topic])
+        return self._tables[(process, topic)]
+
+    def prefetch(self, process: str, topics: Iterable[str]) -> None:
+        """Read those of ``topics`` not read yet, in one pass over ``process``'s log.
+
+        :raises LogFileError: as :meth:`table`
+        """
+        missing = [topic for topic in dict.fromkeys(topics)
+                   if (process, topic) not in self._tables]
+        if not missing:
+            return
+        if process == "plant" and not self.has_truth:
+            tables = {topic: empty_topic_table(topic) for topic in missing}
+        else:
+            path, say = self.path(process), self.progress
+            tables = read_topic_tables(path, missing, None if say is None else (
+                lambda share: say(path.name, share)))
+        self._tables.update({(process, topic): table for topic, table in tables.items()})
 
     @property
     def lockstep(self) -> bool:
@@ -376,12 +398,11 @@ def fault_events(run: str | Path | RunLogs) -> list[dict[str, Any]]:
     for process in LOG_FILES:
         if not run.path(process).exists():
             continue
-        for _, log_time, message in read_messages(run.path(process), ["/events"]):
-            level = int(message.get("level", 0))
-            if level >= LogLevel.WARNING:
-                events.append({"process": process, "t": log_time * 1e-9,
-                               "level": LogLevel(level).name, "name": message.get("name", ""),
-                               "message": message.get("message", "")})
+        table = run.table(process, "/events")
+        for i in np.flatnonzero(table["level"] >= LogLevel.WARNING):
+            events.append({"process": process, "t": int(table[LOG_TIME_COLUMN][i]) * 1e-9,
+                           "level": LogLevel(int(table["level"][i])).name,
+                           "name": str(table["name"][i]), "message": str(table["message"][i])})
     return sorted(events, key=lambda event: event["t"])
 
 
@@ -394,9 +415,9 @@ def rejected_frames(run: str | Path | RunLogs) -> dict[str, dict[str, int]]:
             str(reason): int(count) for reason, count in
             run.run_json.get(f"{process}_stats", {}).get("rejected_frames", {}).items()}
         if run.path(process).exists():
-            for _, _, message in read_messages(run.path(process), ["/bus/rejections"]):
-                reason = str(message["reason"])
-                counts[reason] = max(counts.get(reason, 0), int(message["count"]))
+            table = run.table(process, "/bus/rejections")
+            for reason, count in zip(table["reason"], table["count"], strict=True):
+                counts[str(reason)] = max(counts.get(str(reason), 0), int(count))
         result[process] = counts
     return result
 
@@ -420,6 +441,9 @@ def summarize_run(folder: str | Path | RunLogs,
         For a missing or unreadable log.
     """
     run = _as_run(folder)
+    for process, topics in SUMMARY_TOPICS.items():  # one pass over each file
+        if run.path(process).exists() or process == "controller":
+            run.prefetch(process, topics)
     err = tracking_errors(run)
     t = err["t"]
     duration = float(t[-1] - t[0]) if t.size else 0.0

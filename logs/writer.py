@@ -56,7 +56,7 @@ import orjson
 from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metadata, Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from logs.reader import LogFileError, iter_linear_records
+from logs.reader import LogFileError, Progress, iter_linear_records
 from logs.schemas import (
     MESSAGE_ENCODING,
     POSE_ROW,
@@ -1080,12 +1080,14 @@ def _detach_sink(keep: tuple[int, ...]) -> None:
     gc.freeze()  # the inherited objects are never collected here
 
 
-def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
+def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str],
+            progress: Progress | None = None) -> int:
     """Rewrite a log, finished or not, as a finished and indexed MCAP file.
 
     Reads ``src`` linearly (its complete chunks, CRCs checked) and writes the same header,
     schemas, channels, metadata, attachments and messages (same log and publish times and
-    sequence numbers) to ``dst``.
+    sequence numbers) to ``dst``; ``progress`` gets the share of ``src`` read
+    (:func:`logs.reader.read_messages`).
 
     Returns
     -------
@@ -1101,7 +1103,7 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
     """
     if Path(dst).resolve() == Path(src).resolve():
         raise ValueError(f'Expected a destination other than the source, but got "{dst}"')
-    records = iter_linear_records(src)
+    records = iter_linear_records(src, progress)
     header = next(records)
     if not isinstance(header, Header):
         raise LogFileError(f'Log file "{src}" does not start with a header record')

@@ -29,7 +29,7 @@ from logs.reader import read_messages, validate_log
 from logs.report import FIGURES, true_parameters
 from logs.schemas import SCHEMAS, TOPICS
 from logs.summary import RunLogs, frame_bits, settle_time, summarize_run
-from logs.writer import LogWriter
+from logs.writer import LogWriter, recover
 from tests.conftest import free_port
 from tests.vcan import harness
 
@@ -133,6 +133,23 @@ def test_summary_json_agrees_with_figures_recomputed_from_raw_messages(
               for _, _, message in read_messages(run_folder / f"{process}.mcap", ["/events"])
               if message["level"] >= 3]
     assert [(e["process"], e["message"]) for e in summary["faults"]["events"]] == events
+
+
+def test_summary_reads_each_log_once_and_reports_its_progress_to_the_end(
+        run_folder: Path, tmp_path: Path) -> None:
+    seen: list[tuple[str, float]] = []
+    summarize_run(RunLogs(run_folder, lambda name, share: seen.append((name, share))))
+    for name in ("controller.mcap", "plant.mcap"):
+        shares = [share for file, share in seen if file == name]
+        # one pass per file: the shares only grow, from the start to the end
+        assert len(shares) >= 3 and shares == sorted(shares), (name, shares)
+        assert shares[0] < 0.5 and shares[-1] == 1.0
+    shares = []
+    unfinished = tmp_path / "cut.mcap"
+    data = (run_folder / "plant.mcap").read_bytes()
+    unfinished.write_bytes(data[:_cut_offset(run_folder / "plant.mcap", "chunk")])
+    recover(unfinished, tmp_path / "recovered.mcap", shares.append)
+    assert shares == sorted(shares) and shares[-1] == 1.0 and len(shares) >= 2
 
 
 def _controller_only(run_folder: Path, folder: Path) -> Path:

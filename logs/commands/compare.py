@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from logs.commands import file_progress
 from logs.summary import RunLogs, key_figures, summarize_run
 
 
@@ -29,7 +30,7 @@ def _column_names(folders: Sequence[Path]) -> list[str]:
 
 
 def _do_compare(args: argparse.Namespace) -> int:
-    runs = [RunLogs(folder) for folder in args.runs]
+    runs = [RunLogs(folder, file_progress("compare")) for folder in args.runs]
     summaries = [summarize_run(run, window_start_s=args.window_start) for run in runs]
     print(format_comparison(_column_names([run.folder for run in runs]), summaries))
     return 0

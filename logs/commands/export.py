@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ import can
 import numpy as np
 
 from drivers.errors import ConfigError
+from logs.commands import file_progress
 from logs.reader import LOG_TIME_COLUMN, read_messages
 from logs.schemas import SCHEMAS, TOPICS
 from logs.summary import LOG_FILES, RunLogs
@@ -45,10 +46,13 @@ def candump_path(template: str, node: str) -> Path:
     return path.with_name(f"{path.stem}.{node}{path.suffix}")
 
 
-def _frames(path: Path, channel: str) -> list[can.Message]:
-    """The ``/can/frames`` of one log as python-can messages, in log-time order."""
+def _frames(path: Path, channel: str, progress: Callable[[str, float], None] | None = None
+            ) -> list[can.Message]:
+    """The ``/can/frames`` of one log as python-can messages, in log-time order
+    (``progress`` as :class:`logs.summary.RunLogs`'s)."""
     frames = []
-    for _, log_time, frame in read_messages(path, ["/can/frames"]):
+    for _, log_time, frame in read_messages(path, ["/can/frames"], None if progress is None
+                                            else lambda share: progress(path.name, share)):
         frames.append((log_time, can.Message(
             timestamp=log_time * 1e-9, arbitration_id=frame["id"],
             is_extended_id=frame["is_extended"], is_remote_frame=frame["is_remote"],
@@ -67,7 +71,7 @@ def export_candump(run: RunLogs, template: str, channel: str) -> dict[str, tuple
     ConfigError
         If neither log holds a frame (the run was recorded without ``--log-frames``).
     """
-    frames = {node: _frames(run.path(node), channel) for node in LOG_FILES
+    frames = {node: _frames(run.path(node), channel, run.progress) for node in LOG_FILES
               if run.path(node).exists()}
     if not any(frames.values()):
         raise ConfigError(f'Run "{run.folder}" has no CAN frames (/can/frames): re-run it with '
@@ -147,7 +151,7 @@ def _default_channel(run: RunLogs) -> str:
 def _do_export(args: argparse.Namespace) -> int:
     if args.candump is None and args.csv is None:
         raise ConfigError("export needs --candump [FILE] and/or --csv DIR")
-    run = RunLogs(args.run)
+    run = RunLogs(args.run, file_progress("export"))
     if args.candump is not None:
         template = args.candump or str(run.folder / DEFAULT_CANDUMP)
         for node, (path, count) in export_candump(run, template,

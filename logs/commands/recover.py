@@ -17,6 +17,7 @@ from typing import Any
 from mcap.opcode import Opcode
 
 from drivers.errors import ConfigError
+from logs.commands import file_progress
 from logs.reader import MCAP_MAGIC
 from logs.writer import recover
 
@@ -54,8 +55,10 @@ def recover_file(path: Path) -> str:
         raise ConfigError(f'Cannot keep the unfinished "{path}" as "{backup}": that file '
                           "exists; move it away first")
     path.rename(backup)
+    say = file_progress("recover")
     try:
-        count = recover(backup, path)
+        count = recover(backup, path, None if say is None else (
+            lambda share: say(backup.name, share)))
     except BaseException:
         path.unlink(missing_ok=True)
         backup.rename(path)

@@ -6,11 +6,13 @@ import argparse
 import json
 from typing import Any
 
-from logs.summary import format_summary_table, summarize_run
+from logs.commands import file_progress
+from logs.summary import RunLogs, format_summary_table, summarize_run
 
 
 def _do_summary(args: argparse.Namespace) -> int:
-    summary = summarize_run(args.run, window_start_s=args.window_start)
+    summary = summarize_run(RunLogs(args.run, file_progress("summary")),
+                            window_start_s=args.window_start)
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
