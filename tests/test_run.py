@@ -14,8 +14,11 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from controller.__main__ import build_parser as controller_parser
 from logs.reader import read_topic_table
-from tests.conftest import process_ended
+from plant_emulator.__main__ import build_parser as plant_parser
+from tests.conftest import process_ended, process_group
+from wmr_hil.__main__ import _child_args, build_parser
 
 pytestmark = pytest.mark.slow
 
@@ -78,16 +81,19 @@ def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
         assert a != c, f"{log} is the same for different seeds: the seed has no effect"
 
 
-def _start_realtime(tmp_path: Path, port: int, *, sigint_ignored: bool = False
+def _start_realtime(tmp_path: Path, port: int, *, sigint_ignored: bool = False,
+                    new_session: bool = False
                     ) -> tuple[subprocess.Popen[str], dict[str, int]]:
     """Start a 60 s real-time run; with ``sigint_ignored`` as a shell without job control
-    starts a background job (SIGINT ignored, which its children inherit)."""
+    starts a background job (SIGINT ignored, which its children inherit); with
+    ``new_session`` in a process group of its own, as a terminal's foreground job."""
     command = [sys.executable, "-m", "wmr_hil", "run", "--duration", "60",
                "--config", tolerant_config(tmp_path),
                "--bus-kwargs", f"port={port}", "--out", str(tmp_path / "rt")]
     if sigint_ignored:  # an ignored signal stays ignored across exec
         command = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', *command]
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=new_session)
     run_json = tmp_path / "rt" / "run.json"
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -151,6 +157,52 @@ def test_sigterm_to_the_supervisor_stops_both_children_with_finished_logs(
             assert make_reader(stream, validate_crcs=True).get_summary() is not None
 
 
+@pytest.mark.parametrize("target", ["process group", "supervisor"])
+def test_ctrl_c_stops_both_children_with_finished_logs_and_a_summary(
+        tmp_path: Path, bus_port: int, target: str) -> None:
+    """Ctrl-C as a terminal sends it, SIGINT to the run's whole process group; or to the
+    supervisor alone (``kill -INT PID``)."""
+    proc, pids = _start_realtime(tmp_path, bus_port, new_session=True)
+    try:
+        assert proc.poll() is None, f"the run ended before Ctrl-C: {proc.communicate()[1]}"
+        if target == "process group":
+            os.killpg(os.getpgid(proc.pid), signal.SIGINT)
+        else:
+            os.kill(proc.pid, signal.SIGINT)
+        try:
+            stdout, stderr = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise AssertionError("wmr-hil run did not stop on Ctrl-C") from None
+    finally:  # each child, and the log sink it forked, ended with the run
+        left = [pid for child in ("plant", "controller") for pid in process_group(pids[child])]
+        for pid in left:  # never left behind by a failed test
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes {left} of the run's children outlived it"
+    assert proc.returncode == 130, stderr  # README: 130 interrupted (Ctrl-C)
+    assert "interrupted; both processes stopped" in stderr
+    assert "Traceback" not in stderr
+    run = json.loads((tmp_path / "rt" / "run.json").read_text())
+    assert run["controller_stats"]["cycles"] > 0  # the controller stopped itself, not killed
+    for log in ("plant.mcap", "controller.mcap"):
+        with open(tmp_path / "rt" / log, "rb") as stream:
+            summary = make_reader(stream, validate_crcs=True).get_summary()
+        assert summary is not None and summary.chunk_indexes, f"{log} is not indexed"
+        assert summary.statistics is not None and summary.statistics.message_count > 0
+    assert "tracking" in stdout and "deadlines" in stdout, (stdout, stderr)
+
+
+def test_bus_flags_reach_both_children_as_python_can_parses_them() -> None:
+    timing = ["f_clock=8000000", "brp=1", "tseg1=5", "tseg2=2", "sjw=1", "nof_samples=1"]
+    args = build_parser().parse_args(["run", "-i", "socketcan", "-c", "can1", "-b", "500000",
+                                      "--fd", "--data-bitrate", "2000000", "--timing", *timing])
+    for parser in (controller_parser(), plant_parser()):
+        child = parser.parse_args(_child_args(args, Path("/tmp/run"), {"port": 5}))
+        assert (child.interface, child.channel, child.bitrate, child.fd, child.data_bitrate,
+                child.timing, child.bus_kwargs) == (
+            "socketcan", "can1", 500000, True, 2000000, args.timing, {"port": 5})
+
+
 def test_processes_run_alone_in_two_terminals(tmp_path: Path, bus_port: int) -> None:
     bus = ["--bus-kwargs", f"port={bus_port}", "--lockstep", "--out", str(tmp_path)]
     plant = subprocess.Popen([sys.executable, "-m", "plant_emulator", *bus],
@@ -184,6 +236,11 @@ def test_controller_without_plant_times_out_with_a_hint(tmp_path: Path, bus_port
     (["--config", "/nonexistent.toml"], "no such file"),
     (["--bus-kwargs", f"hop_limit={REFUSED_HOP_LIMIT}", "-i", "udp_multicast"], "hop_limit"),
     (["--idle-poll"], "--idle-poll needs --rt"),
+    # the children's own flags and tables, refused before either starts
+    (["--scenario", "bogus"], 'unknown scenario "bogus"'),
+    (["--controller", "bogus"], 'unknown controller "bogus"'),
+    (["--faults", "drop=2"], "drop"),
+    (["--initial-pose", "1,2"], "--initial-pose"),
 ])
 def test_bad_input_gets_one_line_and_status_2(tmp_path: Path, argv: list[str], text: str
                                               ) -> None:

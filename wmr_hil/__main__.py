@@ -33,10 +33,11 @@ from drivers.cli import (
     run_main,
     update_run_json,
 )
-from drivers.errors import USAGE_STATUS, DriverFaultError
+from drivers.errors import USAGE_STATUS, DriverFaultError, WmrError
 from drivers.motor import driver_class
 from drivers.realtime import check_realtime
-from logs.summary import format_summary_table, summarize_run
+from logs.commands import file_progress
+from logs.summary import RunLogs, format_summary_table, summarize_run
 from plant_emulator.__main__ import build as build_plant
 from plant_emulator.scenarios import DEFAULT_INITIAL_OFFSET
 
@@ -199,12 +200,19 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     status = _supervise(plant, ctrl, ctrl.stdout, live)
     if live:
         print(file=sys.stderr)
-    if status != 0:
+    if status != 0 and status < 128:  # a fault: its message says what happened
         return status
-    summary = summarize_run(folder)
+    # completed, or stopped by a signal (Ctrl-C): the logs are finished either way
+    try:
+        summary = summarize_run(RunLogs(folder, file_progress("wmr-hil run")))
+    except WmrError as error:
+        if status == 0:
+            raise
+        print(f"wmr-hil: no summary of the interrupted run: {error}", file=sys.stderr)
+        return status
     update_run_json(folder, {"summary": summary})
     print(format_summary_table(summary))
-    return 0
+    return status
 
 
 class _Terminated(KeyboardInterrupt):

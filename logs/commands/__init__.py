@@ -15,16 +15,17 @@ from collections.abc import Callable
 COMMANDS = ("summary", "report", "compare", "export", "recover")
 
 
-def file_progress(command: str) -> Callable[[str, float], None] | None:
+def file_progress(prog: str) -> Callable[[str, float], None] | None:
     """On a terminal, a status line on stderr while a log is read (``wmr-logs summary:
-    reading controller.mcap  42 %``), erased when the file is done; None otherwise."""
+    reading controller.mcap  42 %`` for ``prog`` ``wmr-logs summary``), erased when the file
+    is done; None otherwise."""
     if not sys.stderr.isatty():
         return None
     width = 0
 
     def show(name: str, share: float) -> None:
         nonlocal width
-        line = f"wmr-logs {command}: reading {name} {100 * share:3.0f} %"
+        line = f"{prog}: reading {name} {100 * share:3.0f} %"
         width = max(width, len(line))
         print("\r" + (" " * width + "\r" if share >= 1.0 else line), end="", file=sys.stderr,
               flush=True)

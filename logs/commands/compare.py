@@ -30,7 +30,7 @@ def _column_names(folders: Sequence[Path]) -> list[str]:
 
 
 def _do_compare(args: argparse.Namespace) -> int:
-    runs = [RunLogs(folder, file_progress("compare")) for folder in args.runs]
+    runs = [RunLogs(folder, file_progress("wmr-logs compare")) for folder in args.runs]
     summaries = [summarize_run(run, window_start_s=args.window_start) for run in runs]
     print(format_comparison(_column_names([run.folder for run in runs]), summaries))
     return 0

@@ -151,7 +151,7 @@ def _default_channel(run: RunLogs) -> str:
 def _do_export(args: argparse.Namespace) -> int:
     if args.candump is None and args.csv is None:
         raise ConfigError("export needs --candump [FILE] and/or --csv DIR")
-    run = RunLogs(args.run, file_progress("export"))
+    run = RunLogs(args.run, file_progress("wmr-logs export"))
     if args.candump is not None:
         template = args.candump or str(run.folder / DEFAULT_CANDUMP)
         for node, (path, count) in export_candump(run, template,

@@ -14,7 +14,7 @@ from logs.summary import RunLogs
 def _do_report(args: argparse.Namespace) -> int:
     progress = ((lambda line: print(f"wmr-logs report: {line}", file=sys.stderr, flush=True))
                 if sys.stderr.isatty() else None)
-    result = write_report(RunLogs(args.run, file_progress("report")), args.out, progress)
+    result = write_report(RunLogs(args.run, file_progress("wmr-logs report")), args.out, progress)
     print(f"wrote {result.markdown} with {len(result.figures)} figures")
     by_reason: dict[str, list[str]] = {}
     for name, reason in result.skipped.items():

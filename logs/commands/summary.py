@@ -11,7 +11,7 @@ from logs.summary import RunLogs, format_summary_table, summarize_run
 
 
 def _do_summary(args: argparse.Namespace) -> int:
-    summary = summarize_run(RunLogs(args.run, file_progress("summary")),
+    summary = summarize_run(RunLogs(args.run, file_progress("wmr-logs summary")),
                             window_start_s=args.window_start)
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
