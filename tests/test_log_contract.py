@@ -233,3 +233,20 @@ def test_summary_timing_agrees_with_the_raw_cycle_messages_in_real_time(
     # a real-time cycle takes time from SYNC to torque: the figures cannot all be zero
     assert recomputed["latency_p99_us"] > 0.0
     assert any(value != 0.0 for value in recomputed.values())
+
+
+def test_each_topic_is_in_the_file_of_the_process_the_contract_names(
+        lockstep_folder: Path) -> None:
+    """logs.schemas.TOPICS' ``written_by`` against the channels of a real run's two files."""
+    seen: dict[str, set[str]] = defaultdict(set)
+    for process in ("plant", "controller"):
+        with (lockstep_folder / f"{process}.mcap").open("rb") as stream:
+            summary = SeekingReader(stream, validate_crcs=True).get_summary()
+        assert summary is not None
+        for channel in summary.channels.values():
+            seen[channel.topic].add(process)
+    assert set(seen) <= set(TOPICS), "a topic outside the contract"
+    for topic, processes in seen.items():
+        allowed = {"plant", "controller"} if TOPICS[topic].written_by == "both" else {
+            TOPICS[topic].written_by}
+        assert processes <= allowed, (topic, processes, TOPICS[topic].written_by)
