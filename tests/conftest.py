@@ -1,13 +1,19 @@
 """Shared fixtures and helpers: a free UDP port per test for the host-local bus; a process's
-state from /proc."""
+state from /proc; a controller node without a bus."""
 
 from __future__ import annotations
 
 import signal
 import socket
 from pathlib import Path
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:  # imported where used: the vcan guest runs this file too, under emulation
+    from controller.node import ControllerNode
+    from logs.writer import LogWriter
 
 # A shell started without job control ignores SIGINT in its background jobs, and an ignored
 # signal stays ignored across exec: the processes these tests stop with SIGINT (Ctrl-C)
@@ -66,3 +72,25 @@ def process_group(pgid: int) -> list[int]:
             if int(fields[2]) == pgid and fields[0] not in "ZX":
                 members.append(int(entry.name))
     return members
+
+
+def offline_controller(log: LogWriter, *, cycles: int, lockstep: bool, period_s: float = 1e-3,
+                       trajectory: str = "figure-eight") -> ControllerNode:
+    """A ControllerNode of the default robot and law whose frames go nowhere, for driving
+    its cycle's parts (logging, safety checks) one by one."""
+    from controller.estimator import PoseEKF
+    from controller.laws import CONTROLLER_NAMES, make_controller
+    from controller.node import ControllerNode
+    from controller.trajectories import make_trajectory
+    from drivers.robot import load_robot
+
+    description = load_robot()
+    law = make_controller(CONTROLLER_NAMES[0], description.robot, description.drives,
+                          period_s)
+    estimator = PoseEKF(description.robot, description.encoder, description.gyro,
+                        description.pose_sensor, period_s)
+    bus = SimpleNamespace(send=lambda msg: None)
+    return ControllerNode(bus, log, description,  # type: ignore[arg-type]
+                          make_trajectory(trajectory, description.robot,
+                                          duration_s=max(1.0, cycles * period_s)),
+                          law, estimator, period_s=period_s, cycles=cycles, lockstep=lockstep)

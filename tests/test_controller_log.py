@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
-from controller.estimator import Estimate, PoseEKF
-from controller.laws import CONTROLLER_NAMES, Command, make_controller
-from controller.node import ControllerNode
-from controller.trajectories import make_trajectory
-from drivers.robot import load_robot
+from controller.estimator import Estimate
+from controller.laws import Command
 from logs.reader import read_messages
 from logs.schemas import frame_transform, pose_in_frame
 from logs.writer import LogWriter
+from tests.conftest import offline_controller
 
 PERIOD_S = 1e-3
 
@@ -22,20 +19,13 @@ def _log_cycles(path: Path, diagnostics: list[dict[str, float]],
                 estimates: list[Estimate] | None = None) -> None:
     """Log one lock-step cycle per entry of ``diagnostics``, the law's values of that cycle
     (and of ``estimates``, the estimate; default: one valid pose for all)."""
-    description = load_robot()
-    trajectory = make_trajectory("figure-eight", description.robot, duration_s=1.0)
-    law = make_controller(CONTROLLER_NAMES[0], description.robot, description.drives,
-                          PERIOD_S)
-    estimator = PoseEKF(description.robot, description.encoder, description.gyro,
-                        description.pose_sensor, PERIOD_S)
-    bus = SimpleNamespace(send=lambda msg: None)
     est = Estimate(seq=0, x=0.1, y=0.2, theta=0.3, P=(1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-3),
                    v=0.5, omega=0.1, gyro_bias=0.0, valid=True, predict_only=False,
                    innovations=())
     with LogWriter(path) as log:
-        node = ControllerNode(bus, log, description, trajectory, law,  # type: ignore[arg-type]
-                              estimator, period_s=PERIOD_S, cycles=len(diagnostics),
-                              lockstep=True)
+        node = offline_controller(log, cycles=len(diagnostics), lockstep=True,
+                                  period_s=PERIOD_S)
+        trajectory = node.trajectory
         for k, values in enumerate(diagnostics):
             t = k * PERIOD_S
             cmd = Command(tau1=0.1 * k, tau2=-0.1 * k, saturated=False, phi1_c=0.0,

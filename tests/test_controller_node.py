@@ -3,35 +3,23 @@
 from __future__ import annotations
 
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 
-from controller.estimator import PoseEKF
-from controller.laws import CONTROLLER_NAMES, make_controller
-from controller.node import WATCHDOG_MIN_CYCLES, ControllerNode
-from controller.trajectories import make_trajectory
+from controller.node import WATCHDOG_MIN_CYCLES
 from drivers.errors import WatchdogError
 from drivers.motor import WheelSample
-from drivers.robot import load_robot
 from logs.writer import LogWriter
+from tests.conftest import offline_controller
 
 PERIOD_S = 1e-3
 
 
 def test_sensor_watchdog_fires_on_silent_cycles_not_on_a_stall_of_the_loop(
         tmp_path: Path) -> None:
-    description = load_robot()
-    trajectory = make_trajectory("circle", description.robot, duration_s=5.0)
-    law = make_controller(CONTROLLER_NAMES[0], description.robot, description.drives,
-                          PERIOD_S)
-    estimator = PoseEKF(description.robot, description.encoder, description.gyro,
-                        description.pose_sensor, PERIOD_S)
-    bus = SimpleNamespace(send=lambda msg: None)
     sample = WheelSample(angle_rad=0.0, rate_rad_s=0.0, stamp_s=0.0)
     with LogWriter(tmp_path / "controller.mcap") as log:
-        node = ControllerNode(bus, log, description, trajectory, law,  # type: ignore[arg-type]
-                              estimator, period_s=PERIOD_S, cycles=5000, lockstep=False)
+        node = offline_controller(log, cycles=5000, lockstep=False, period_s=PERIOD_S)
         limit_cycles = round(node.safety.sensor_timeout_s / PERIOD_S)
         node._check_safety(0, (sample, sample), 0.0)
         # the loop stalled for twice the watchdog's time (its slots skipped, no SYNC sent);
