@@ -332,15 +332,15 @@ def write_report(run: str | Path | RunLogs, out: str | Path | None = None,
         For a missing or damaged log.
     """
     run = run if isinstance(run, RunLogs) else RunLogs(run)
+    say = progress or (lambda _line: None)
+    steps = len(FIGURES) + 1
+    say(f"[1/{steps}] summary")
+    summary = summarize_run(run)  # first: a run it refuses gets no report folder
     folder = Path(out) if out is not None else run.folder / "report"
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise ConfigError(f'Cannot create report folder "{folder}": {error.strerror}') from None
-    say = progress or (lambda _line: None)
-    steps = len(FIGURES) + 1
-    say(f"[1/{steps}] summary")
-    summary = summarize_run(run)
     written: list[Path] = []
     skipped: dict[str, str] = {}
     for index, spec in enumerate(FIGURES, start=2):

@@ -436,11 +436,15 @@ def summarize_run(folder: str | Path | RunLogs,
     Raises
     ------
     ConfigError
-        If ``folder`` is not a run folder.
+        If ``folder`` is not a run folder, or has no controller.mcap.
     LogFileError
-        For a missing or unreadable log.
+        For an unreadable log.
     """
     run = _as_run(folder)
+    if not run.path("controller").exists():
+        raise ConfigError(f'Expected {LOG_FILES["controller"]} in run folder "{run.folder}": '
+                          "the summary needs the controller's log (the plant's alone has no "
+                          "cycles)")
     for process, topics in SUMMARY_TOPICS.items():  # one pass over each file
         if run.path(process).exists() or process == "controller":
             run.prefetch(process, topics)

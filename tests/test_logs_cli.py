@@ -519,6 +519,20 @@ def test_a_missing_run_folder_gives_one_line_and_status_2(
     assert err == f'wmr-logs: error: Run folder "{missing}" does not exist\n'
 
 
+@pytest.mark.parametrize("command", ["summary", "report", "compare"])
+def test_a_run_folder_without_controller_log_gives_one_line_and_status_2(
+        command: str, run_folder: Path, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "plant-only"
+    folder.mkdir()
+    shutil.copy(run_folder / "plant.mcap", folder)
+    status, out, err = wmr_logs(capsys, command, folder)
+    assert status == 2 and not out
+    assert err.startswith(f'wmr-logs: error: Expected controller.mcap in run folder "{folder}"')
+    assert err.count("\n") == 1
+    assert sorted(path.name for path in folder.iterdir()) == ["plant.mcap"]
+
+
 def test_a_damaged_log_gives_one_line(tmp_path: Path,
                                       capsys: pytest.CaptureFixture[str]) -> None:
     _write_synthetic_run(tmp_path / "run")
