@@ -6,15 +6,15 @@ Tracking error is that of the axle midpoint: the truth's midpoint of the wheel c
 interpolating the truth, for asynchronous drives such as ODrives); heading error is
 θ − θr wrapped to [−π, π). A run on real drives has no plant.mcap: its tracking error is
 that of the EKF's estimate (``/estimator/state``), and the estimator has no truth to be
-checked against (``tracking.pose`` says which). Figures after ``window_start_s`` are the steady state. Timing comes
-from ``/control/cycle``, the host's busy and stolen CPU time over the loop from ``run.json``
-(``controller_stats.host_cpu``); the estimator is the EKF posterior (``/estimator/state``)
-against the truth, and its gate from ``/estimator/innovation``. Faults are the
-WARNING-or-worse events of both ``/events`` channels and the rejected frames of both
-``/bus/rejections`` channels.
+checked against (``tracking.pose`` says which). Figures after ``window_start_s`` are the
+steady state. Timing comes from ``/control/cycle``, the host's busy and stolen CPU time over
+the loop from ``run.json`` (``controller_stats.host_cpu``); the estimator is the EKF
+posterior (``/estimator/state``) against the truth, and its gate from
+``/estimator/innovation``. Faults are the WARNING-or-worse events of both ``/events``
+channels and the rejected frames of both ``/bus/rejections`` channels.
 
 :class:`RunLogs` reads each topic once and keeps it, so that the summary and the report share
-one pass per topic.
+it; the summary reads all it needs from a file in one pass (:data:`SUMMARY_TOPICS`).
 """
 
 from __future__ import annotations
