@@ -37,8 +37,8 @@ _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4
 
 #: Extra column :func:`read_topic_table` adds: each message's log time [ns].
 LOG_TIME_COLUMN = "log_time_ns"
-#: A reader's progress callback: the share of the file read (0..1)
-Progress = Callable[[float], None]
+#: A reader's progress callback: the file's name and the share of it read (0..1)
+Progress = Callable[[str, float], None]
 #: messages read between two progress calls
 PROGRESS_EVERY = 4096
 
@@ -110,9 +110,8 @@ def iter_linear_records(path: str | os.PathLike[str], progress: Progress | None 
         except (EndOfFile, *_READ_ERRORS) as error:
             raise _damaged(path, error) from None
         yield first
-        size = max(1, os.fstat(stream.fileno()).st_size)
         try:
-            yield from _reporting(records, lambda _: stream.tell() / size, progress)
+            yield from _reporting(records, _position_share(stream), path, progress)
         except EndOfFile:
             return
         except _READ_ERRORS as error:
@@ -121,21 +120,28 @@ def iter_linear_records(path: str | os.PathLike[str], progress: Progress | None 
             raise _damaged(path, error) from None
 
 
-def _reporting(items: Iterator[T], share: Callable[[int], float], progress: Progress | None
-               ) -> Iterator[T]:
-    """``items``, with ``progress`` told ``share(items so far)`` (0..1) every
-    :data:`PROGRESS_EVERY` items and 1.0 once the reading ends (at the end, a torn record,
-    or an error)."""
+def _reporting(items: Iterator[T], share: Callable[[int], float],
+               path: str | os.PathLike[str], progress: Progress | None) -> Iterator[T]:
+    """``items``, read from ``path``, with ``progress`` told ``share(items so far)`` (0..1)
+    every :data:`PROGRESS_EVERY` items and 1.0 once the reading ends (at the end, a torn
+    record, or an error)."""
     if progress is None:
         yield from items
         return
+    name = os.path.basename(path)
     try:
         for count, item in enumerate(items):
             if count % PROGRESS_EVERY == 0:
-                progress(min(1.0, share(count)))
+                progress(name, min(1.0, share(count)))
             yield item
     finally:
-        progress(1.0)
+        progress(name, 1.0)
+
+
+def _position_share(stream: IO[bytes]) -> Callable[[int], float]:
+    """The share of ``stream``'s file read so far, for a linear reader."""
+    size = max(1, os.fstat(stream.fileno()).st_size)
+    return lambda _count: stream.tell() / size
 
 
 def _torn_at_end(stream: Any) -> bool:
@@ -169,10 +175,10 @@ def _raw_messages(
                 total = 0 if summary is None or summary.statistics is None else sum(
                     count for ident, count in summary.statistics.channel_message_counts.items()
                     if wanted is None or summary.channels[ident].topic in wanted)
-                yield from _reporting(messages, lambda count: count / max(1, total), progress)
+                yield from _reporting(messages, lambda count: count / max(1, total), path,
+                                      progress)
             else:
-                size = max(1, os.fstat(stream.fileno()).st_size)
-                yield from _reporting(messages, lambda _: stream.tell() / size, progress)
+                yield from _reporting(messages, _position_share(stream), path, progress)
         except EndOfFile:
             if finished:
                 raise LogFileError(f'Log file "{path}" is damaged: a record is truncated'
@@ -205,8 +211,8 @@ def read_messages(
     topics : iterable of str, optional
         Only these topics (all when omitted).
     progress : callable, optional
-        Called with the share of the file read (0..1) every few thousand messages, and
-        with 1.0 at the end.
+        Called with the file's name and the share of it read (0..1) every few thousand
+        messages, and with 1.0 at the end (:data:`Progress`).
 
     Raises
     ------

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,13 @@ import numpy as np
 
 from drivers import protocol
 from drivers.errors import ConfigError
-from logs.reader import LOG_TIME_COLUMN, LogFileError, empty_topic_table, read_topic_tables
+from logs.reader import (
+    LOG_TIME_COLUMN,
+    LogFileError,
+    Progress,
+    empty_topic_table,
+    read_topic_tables,
+)
 from logs.schemas import LogLevel
 
 #: error band for the settling time [m]
@@ -111,10 +117,9 @@ class RunLogs:
         If ``run.json`` exists but is not a JSON object.
     """
 
-    def __init__(self, folder: str | Path,
-                 progress: Callable[[str, float], None] | None = None) -> None:
+    def __init__(self, folder: str | Path, progress: Progress | None = None) -> None:
         self.folder = Path(folder)
-        #: called with a log's file name and the share of it read (0..1) while it is read
+        #: told a log's file name and the share of it read (0..1) while it is read
         self.progress = progress
         if not self.folder.exists():
             raise ConfigError(f'Run folder "{folder}" does not exist')
@@ -162,9 +167,7 @@ class RunLogs:
         if process == "plant" and not self.has_truth:
             tables = {topic: empty_topic_table(topic) for topic in missing}
         else:
-            path, say = self.path(process), self.progress
-            tables = read_topic_tables(path, missing, None if say is None else (
-                lambda share: say(path.name, share)))
+            tables = read_topic_tables(self.path(process), missing, self.progress)
         self._tables.update({(process, topic): table for topic, table in tables.items()})
 
     @property
@@ -446,8 +449,7 @@ def summarize_run(folder: str | Path | RunLogs,
                           "the summary needs the controller's log (the plant's alone has no "
                           "cycles)")
     for process, topics in SUMMARY_TOPICS.items():  # one pass over each file
-        if run.path(process).exists() or process == "controller":
-            run.prefetch(process, topics)
+        run.prefetch(process, topics)
     err = tracking_errors(run)
     t = err["t"]
     duration = float(t[-1] - t[0]) if t.size else 0.0

@@ -1087,7 +1087,7 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str],
     Reads ``src`` linearly (its complete chunks, CRCs checked) and writes the same header,
     schemas, channels, metadata, attachments and messages (same log and publish times and
     sequence numbers) to ``dst``; ``progress`` gets the share of ``src`` read
-    (:func:`logs.reader.read_messages`).
+    (:data:`logs.reader.Progress`).
 
     Returns
     -------

@@ -52,12 +52,19 @@ def bus_port() -> int:
     return free_port()
 
 
-@pytest.fixture(autouse=True)
-def _no_python_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Tests never pick up the developer's ~/.canrc or CAN_* environment."""
+def without_python_can_config(patch: pytest.MonkeyPatch,
+                              tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Hide the developer's ~/.canrc and CAN_* environment (a fresh HOME)."""
     for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(name, raising=False)
-    monkeypatch.setenv("HOME", str(tmp_path_factory.mktemp("home")))
+        patch.delenv(name, raising=False)
+    patch.setenv("HOME", str(tmp_path_factory.mktemp("home")))
+
+
+@pytest.fixture(autouse=True)
+def _no_python_can_config(monkeypatch: pytest.MonkeyPatch,
+                          tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Tests never pick up the developer's ~/.canrc or CAN_* environment."""
+    without_python_can_config(monkeypatch, tmp_path_factory)
 
 
 def process_group(pgid: int) -> list[int]:

@@ -31,7 +31,7 @@ from controller.node import HOLD_S
 from drivers.errors import WatchdogError, exit_status
 from drivers.protocol import NodeId, NodeState
 from logs.reader import MCAP_MAGIC, read_messages, read_topic_table
-from tests.conftest import free_port, process_group
+from tests.conftest import free_port, process_group, without_python_can_config
 
 RATE_HZ = 200.0
 PERIOD_S = 1.0 / RATE_HZ
@@ -83,10 +83,8 @@ def controller_group_killed(tmp_path_factory: pytest.TempPathFactory
     log stays unfinished). The plant runs on until its drives' watchdogs fired, then gets
     Ctrl-C. Yields the run folder and the plant's outcome."""
     folder = tmp_path_factory.mktemp("controller-killed")
-    with pytest.MonkeyPatch.context() as patch:  # as conftest's autouse fixture, per module
-        for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-            patch.delenv(name, raising=False)
-        patch.setenv("HOME", str(tmp_path_factory.mktemp("home")))
+    with pytest.MonkeyPatch.context() as patch:  # the autouse fixture's, for a module fixture
+        without_python_can_config(patch, tmp_path_factory)
         plant, ctrl = run_until_tracking(folder, free_port(), controller_group=True)
     try:
         assert len(process_group(ctrl.pid)) >= 2, "the controller forked no log sink"

@@ -148,7 +148,7 @@ def test_summary_reads_each_log_once_and_reports_its_progress_to_the_end(
     unfinished = tmp_path / "cut.mcap"
     data = (run_folder / "plant.mcap").read_bytes()
     unfinished.write_bytes(data[:_cut_offset(run_folder / "plant.mcap", "chunk")])
-    recover(unfinished, tmp_path / "recovered.mcap", shares.append)
+    recover(unfinished, tmp_path / "recovered.mcap", lambda _name, share: shares.append(share))
     assert shares == sorted(shares) and shares[-1] == 1.0 and len(shares) >= 2
 
 

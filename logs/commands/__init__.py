@@ -9,13 +9,14 @@ progress on a terminal (:func:`file_progress`).
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+
+from logs.reader import Progress
 
 #: subcommand modules, in the order ``wmr-logs --help`` lists them
 COMMANDS = ("summary", "report", "compare", "export", "recover")
 
 
-def file_progress(prog: str) -> Callable[[str, float], None] | None:
+def file_progress(prog: str) -> Progress | None:
     """On a terminal, a status line on stderr while a log is read (``wmr-logs summary:
     reading controller.mcap  42 %`` for ``prog`` ``wmr-logs summary``), erased when the file
     is done; None otherwise."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,7 @@ import numpy as np
 
 from drivers.errors import ConfigError
 from logs.commands import file_progress
-from logs.reader import LOG_TIME_COLUMN, read_messages
+from logs.reader import LOG_TIME_COLUMN, Progress, read_messages
 from logs.schemas import SCHEMAS, TOPICS
 from logs.summary import LOG_FILES, RunLogs
 
@@ -46,13 +46,11 @@ def candump_path(template: str, node: str) -> Path:
     return path.with_name(f"{path.stem}.{node}{path.suffix}")
 
 
-def _frames(path: Path, channel: str, progress: Callable[[str, float], None] | None = None
+def _frames(path: Path, channel: str, progress: Progress | None = None
             ) -> list[can.Message]:
-    """The ``/can/frames`` of one log as python-can messages, in log-time order
-    (``progress`` as :class:`logs.summary.RunLogs`'s)."""
+    """The ``/can/frames`` of one log as python-can messages, in log-time order."""
     frames = []
-    for _, log_time, frame in read_messages(path, ["/can/frames"], None if progress is None
-                                            else lambda share: progress(path.name, share)):
+    for _, log_time, frame in read_messages(path, ["/can/frames"], progress):
         frames.append((log_time, can.Message(
             timestamp=log_time * 1e-9, arbitration_id=frame["id"],
             is_extended_id=frame["is_extended"], is_remote_frame=frame["is_remote"],

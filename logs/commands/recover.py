@@ -55,10 +55,8 @@ def recover_file(path: Path) -> str:
         raise ConfigError(f'Cannot keep the unfinished "{path}" as "{backup}": that file '
                           "exists; move it away first")
     path.rename(backup)
-    say = file_progress("wmr-logs recover")
     try:
-        count = recover(backup, path, None if say is None else (
-            lambda share: say(backup.name, share)))
+        count = recover(backup, path, file_progress("wmr-logs recover"))
     except BaseException:
         path.unlink(missing_ok=True)
         backup.rename(path)
