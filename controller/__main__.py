@@ -6,7 +6,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -26,6 +25,7 @@ from controller.trajectories import (
 from drivers.bus import open_bus, undecodable_datagrams
 from drivers.cli import (
     RunOptions,
+    StopRequest,
     add_run_arguments,
     load_run_robot,
     parse_pose,
@@ -62,10 +62,6 @@ def build_parser() -> argparse.ArgumentParser:
                        help="live progress: a status line on a terminal (auto), JSON lines "
                             "on stdout (jsonl, for wmr-hil run), or none")
     return parser
-
-
-def _terminate(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 def _progress_printer(mode: str) -> Any:
@@ -150,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     _announce(f"controller: {trajectory.name} starts at ({x0:g}, {y0:g}) m heading "
               f"{math.degrees(th0):g} deg; start the plant with "
               f"--start-pose={x0:g},{y0:g},{math.degrees(th0):g} to begin 0.3 m / 15 deg off it")
-    signal.signal(signal.SIGTERM, _terminate)
+    stop = StopRequest()
     update_run_json(folder, {
         "nominal": {k: getattr(description.robot, k)
                     for k in ("m_c", "m_w", "m_prime", "r", "b", "d", "w", "l")},
@@ -173,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
                                   lockstep=options.lockstep, safety=setup.safety,
                                   progress=_progress_printer(args.progress),
                                   drives=options.drives,
-                                  initial_pose=setup.initial_pose)
+                                  initial_pose=setup.initial_pose, check_stop=stop.check)
             if options.log_frames:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)

@@ -37,6 +37,7 @@ import dataclasses
 import gc
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,6 +69,8 @@ MAX_LOG_BACKLOG = 20000
 BACKLOG_WAIT_S = 0.005
 #: heartbeat period of the controller node [s]
 HEARTBEAT_S = 0.1
+#: the longest one wait for frames blocks before the node checks for a stop request [s]
+STOP_POLL_S = 0.05
 #: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
 #: (a fix 30 ms old replays 30 cycles, ~0.2-0.5 ms: alone it made the cycle overrun)
 FIX_BUDGET_S = 50e-6
@@ -166,6 +169,8 @@ class ControllerNode:
     :param initial_pose: asynchronous drives: the robot's pose at the start (x [m], y [m],
         theta [rad] of the axle midpoint in ``world``; default the trajectory's start), where
         the odometry-only EKF starts
+    :param check_stop: raises KeyboardInterrupt once a stop was requested
+        (:class:`drivers.cli.StopRequest`); called before every wait for frames
     :raises ConfigError: when the back-end refuses the description or the clock
     """
 
@@ -174,8 +179,10 @@ class ControllerNode:
                  period_s: float, cycles: int, lockstep: bool,
                  safety: SafetyLimits | None = None, progress: Any = None,
                  drives: str = "native",
-                 initial_pose: tuple[float, float, float] | None = None) -> None:
+                 initial_pose: tuple[float, float, float] | None = None,
+                 check_stop: Callable[[], None] = lambda: None) -> None:
         self.bus = bus
+        self.check_stop = check_stop
         self.log = log
         self.description = description
         self.trajectory = trajectory
@@ -285,7 +292,10 @@ class ControllerNode:
         return ref, sync
 
     def _receive(self, timeout: float) -> None:
-        for msg in self.bus.recv_all(timeout):
+        """Handle the frames that arrive within ``timeout`` [s] (at most :data:`STOP_POLL_S`),
+        after ``check_stop``: every wait of the node passes here, at least every 50 ms."""
+        self.check_stop()
+        for msg in self.bus.recv_all(min(timeout, STOP_POLL_S)):
             self._handle(msg)
 
     def _handle(self, msg: can.Message) -> None:

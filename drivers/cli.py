@@ -17,11 +17,13 @@ import json
 import math
 import os
 import resource
+import signal
 import sys
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from drivers.bus import add_bus_arguments
@@ -251,6 +253,33 @@ def process_usage() -> dict[str, float]:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return {"cpu_user_s": usage.ru_utime, "cpu_system_s": usage.ru_stime,
             "peak_rss_mib": usage.ru_maxrss / 1024.0}
+
+
+class StopRequest:
+    """SIGINT and SIGTERM as a request to stop, honoured where a loop calls :meth:`check`.
+
+    Left to Python, SIGINT raises KeyboardInterrupt wherever the process happens to be:
+    between counting a rejected frame and logging it, say, or between the two torque
+    frames. Installed, the handlers only note the signal, and :meth:`check` raises
+    KeyboardInterrupt at a point where nothing is half done; the loops call it at least
+    every 50 ms. Signals after the first are noted too, so that the stop's own clean-up
+    (zero torque, finished logs) runs to its end.
+    """
+
+    def __init__(self) -> None:
+        #: the first signal received, or None
+        self.signum: int | None = None
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._note)
+
+    def _note(self, signum: int, frame: FrameType | None) -> None:
+        if self.signum is None:
+            self.signum = signum
+
+    def check(self) -> None:
+        """:raises KeyboardInterrupt: once a stop was requested"""
+        if self.signum is not None:
+            raise KeyboardInterrupt
 
 
 def run_main(prog: str, parser: argparse.ArgumentParser,

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 from collections.abc import Sequence
-from typing import Any
 
 from drivers import protocol
 from drivers.bus import open_bus, undecodable_datagrams
 from drivers.cli import (
     RunOptions,
+    StopRequest,
     add_run_arguments,
     parse_pose,
     prepare_run_folder,
@@ -55,10 +54,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def _announce(text: str) -> None:
     """Say which bus was chosen (``wmr-hil run`` says it once for both children)."""
     if not os.environ.get("WMR_SUPERVISED"):
@@ -92,18 +87,18 @@ def run(args: argparse.Namespace) -> int:
     rt_text, poller = apply_policy(options.rt, options.idle_poll, cpu=0)
     folder = prepare_run_folder(options.out)
     plant = Plant(scenario, state, options.period_s, options.seed, faults=faults.devices)
+    stop = StopRequest()
     if options.drives == "odrive":
-        signal.signal(signal.SIGTERM, _terminate)
         if poller is not None:  # no SYNC to wait for: the drives stream from the start
             poller.start()
         return serve_odrive(args, options, plant, initial_state=state, faults=faults,
-                            rt_text=rt_text, folder=folder, announce=_announce)
+                            rt_text=rt_text, folder=folder, announce=_announce,
+                            check_stop=stop.check)
     accept = [protocol.FRAME_BY_NAME[name].frame_id for name in ACCEPTED_FRAMES]
     node_bus, choice = open_bus(args, role="plant", accept_ids=accept,
                                 announce=_announce)
     bus = wrap_bus(node_bus, faults, role="plant", seed=options.seed, lockstep=options.lockstep,
                    period_s=options.period_s)
-    signal.signal(signal.SIGTERM, _terminate)
     if options.rt:
         print(f"plant: {rt_text}", file=sys.stderr)
     update_run_json(folder, {
@@ -127,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)
             try:
-                node.serve(args.stop_after)
+                node.serve(args.stop_after, check_stop=stop.check)
             except KeyboardInterrupt:
                 pass
             finally:

@@ -288,14 +288,17 @@ class PlantNode:
 
     # -- main loop ---------------------------------------------------------------------
 
-    def serve(self, stop_after_s: float | None = None) -> None:
-        """Serve until interrupted (KeyboardInterrupt/SystemExit) or ``stop_after_s`` of plant time.
+    def serve(self, stop_after_s: float | None = None, *,
+              check_stop: Callable[[], None] = lambda: None) -> None:
+        """Serve until ``stop_after_s`` of plant time, or until ``check_stop``, called on each
+        pass (at least every 50 ms), raises (KeyboardInterrupt).
 
         Real time: shortly before each expected SYNC the truth is integrated through the
         end of the period and the bus polled (see the module's docstring); logging is
         serviced only in the time left before that point.
         """
         while True:
+            check_stop()
             now = time.perf_counter()
             if (not self.lockstep or not self.started) and now >= self.next_heartbeat:
                 self._catch_up(now)

@@ -222,14 +222,16 @@ class ODrivePlantNode:
 
     # -- main loop ----------------------------------------------------------------------
 
-    def serve(self, stop_after_s: float | None = None) -> None:
-        """Run ticks on absolute deadlines until interrupted (KeyboardInterrupt/SystemExit)
-        or ``stop_after_s`` seconds of plant time."""
+    def serve(self, stop_after_s: float | None = None, *,
+              check_stop: Callable[[], None] = lambda: None) -> None:
+        """Run ticks on absolute deadlines until ``stop_after_s`` seconds of plant time, or
+        until ``check_stop``, called before each tick, raises (KeyboardInterrupt)."""
         for drive in (NodeId.DRIVE_LEFT, NodeId.DRIVE_RIGHT):  # the axes switch the motors
             self.plant.nmt(NmtCommand.ARM, drive)
         self.t0 = time.perf_counter()
         period = self.period_s
         while stop_after_s is None or self.plant.t < stop_after_s - 1e-9:
+            check_stop()
             deadline = self.t0 + self.tick_count * period
             now = time.perf_counter()
             if now - deadline > period:
@@ -260,13 +262,15 @@ class ODrivePlantNode:
 
 def serve_odrive(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
                  initial_state: Sequence[float], faults: FaultConfig, rt_text: str,
-                 folder: Path, announce: Callable[[str], None] | None = None) -> int:
+                 folder: Path, announce: Callable[[str], None] | None = None,
+                 check_stop: Callable[[], None] = lambda: None) -> int:
     """Open the bus, serve ``plant`` in ODrive mode until stopped, and write run.json.
 
     ``run.json`` gets the ``plant`` section of the native node plus ``drives = "odrive"``
     and the ``odrive`` settings (:func:`odrive_settings`), and ``plant_stats`` at the end.
 
     :param announce: reports the bus choice
+    :param check_stop: raises KeyboardInterrupt once a stop is requested (:meth:`ODrivePlantNode.serve`)
     :returns: the exit status (0)
     :raises ConfigError: for lock-step, or bad ODrive settings
     """
@@ -300,7 +304,7 @@ def serve_odrive(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
         if options.log_frames:
             bus.hook = FrameLogger(log, time.time_ns)
         try:
-            node.serve(args.stop_after)
+            node.serve(args.stop_after, check_stop=check_stop)
         except KeyboardInterrupt:
             pass
         finally:

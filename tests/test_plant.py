@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -11,9 +13,11 @@ import pytest
 
 from drivers import protocol
 from drivers.bus import NodeBus
+from drivers.cli import StopRequest
 from drivers.errors import ConfigError
 from drivers.protocol import ErrorBits, NmtCommand, NodeState
 from drivers.robot import RobotDescription, load_robot
+from logs.reader import read_messages
 from logs.writer import LogWriter
 from plant_emulator.dynamics import COORDINATE_NAMES
 from plant_emulator.node import PlantNode
@@ -342,3 +346,37 @@ def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
         assert [m.data for m in answer] == [m.data for m in prepared[1] + prepared[2]]
         assert answer[0].data == fix.data
         assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [6, 6, 6]
+
+
+def test_a_stop_signal_lets_the_node_finish_the_frames_in_hand(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGTERM while a batch of frames is in hand: each is counted and logged, then the node
+    stops; a second signal during the clean-up is only noted."""
+    garbage = [can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False)
+               for _ in range(50)]
+    batches = [garbage]
+
+    def recv_all(timeout: float | None) -> list[can.Message]:
+        if not batches:
+            return []
+        os.kill(os.getpid(), signal.SIGTERM)  # arrives while the node handles the batch
+        return batches.pop()
+
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with can.Bus(interface="virtual", channel="plant-stop") as raw, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        bus = NodeBus(raw, "plant")
+        monkeypatch.setattr(bus, "recv_all", recv_all)
+        node = PlantNode(make_plant(), bus, log, period_s=PERIOD_S, lockstep=True)
+        try:
+            stop = StopRequest()
+            with pytest.raises(KeyboardInterrupt):
+                node.serve(check_stop=stop.check)
+            os.kill(os.getpid(), signal.SIGINT)
+            assert stop.signum == signal.SIGTERM
+        finally:
+            signal.signal(signal.SIGINT, handlers[0])
+            signal.signal(signal.SIGTERM, handlers[1])
+    assert sum(node.decoder.rejected.values()) == len(garbage)
+    logged = list(read_messages(tmp_path / "plant.mcap", ["/bus/rejections"]))
+    assert len(logged) == len(garbage)
