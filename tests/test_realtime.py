@@ -144,3 +144,44 @@ def test_check_realtime_refuses_a_user_without_rt_permission() -> None:
         finally:
             os._exit(status)
     assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
+
+
+#: a SCHED_IDLE busy loop on the given CPU, as a log sink is: prints its pid, spins for ever
+_IDLE_COMPETITOR = """
+import os, sys
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+os.sched_setaffinity(0, {int(sys.argv[1])})
+print(os.getpid(), flush=True)
+while True:
+    pass
+"""
+
+
+def test_idle_poller_leaves_its_cpu_to_another_sched_idle_task() -> None:
+    """A log sink runs at SCHED_IDLE too: the poller must not take half of its time."""
+    parent = subprocess.Popen([sys.executable, "-c", _POLLER_PARENT], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    assert parent.stdin is not None and parent.stdout is not None
+    competitor = None
+    try:
+        pid, cpu = map(int, parent.stdout.readline().split())
+        parent.stdin.write("go\n")
+        parent.stdin.flush()
+        assert parent.stdout.readline().strip() == "started"
+        competitor = subprocess.Popen([sys.executable, "-c", _IDLE_COMPETITOR, str(cpu)],
+                                      stdout=subprocess.PIPE, text=True)
+        assert competitor.stdout is not None
+        competitor.stdout.readline()
+        poller_start, competitor_start = process_stat(pid)[1], process_stat(competitor.pid)[1]
+        time.sleep(1.0)
+        poller_ticks = process_stat(pid)[1] - poller_start
+        competitor_ticks = process_stat(competitor.pid)[1] - competitor_start
+        # equal shares without the yield; nearly all of it to the competitor with it
+        assert competitor_ticks > 4 * max(poller_ticks, 1), (poller_ticks, competitor_ticks)
+    finally:
+        if competitor is not None:
+            competitor.kill()
+            competitor.wait()
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    assert _wait_ended(pid, 5.0), "the poller outlived its parent"
