@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import socket
 import time
 from collections.abc import Callable
@@ -58,6 +60,35 @@ def start_policy(parser: argparse.ArgumentParser, args: argparse.Namespace
     if poller is not None:
         poller.start()
     return flags, granted
+
+
+def _python_steps(n: int) -> int:
+    total = 0
+    for i in range(n):
+        total += i
+    return total
+
+
+def python_speed_us(seconds: float = 0.3) -> list[float]:
+    """How fast each CPU runs Python now: the best time of a 1000-step loop [µs] over
+    ``seconds`` on each CPU this process may use, in CPU order; the process's affinity is
+    restored. A hypervisor can slow a virtual CPU for seconds at a time without counting it
+    as stolen time; this shows it (the figure grows as the CPU slows)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    speeds = []
+    try:
+        for cpu in cpus:
+            os.sched_setaffinity(0, {cpu})
+            best = math.inf
+            end = time.perf_counter() + seconds
+            while time.perf_counter() < end:
+                start = time.perf_counter()
+                _python_steps(1000)
+                best = min(best, time.perf_counter() - start)
+            speeds.append(best * 1e6)
+    finally:
+        os.sched_setaffinity(0, cpus)
+    return speeds
 
 
 def zero_frame(name: str) -> can.Message:

@@ -10,7 +10,10 @@ CPU use and peak resident memory of each process, launch-to-first-SYNC, the esti
 bus load at 500 kbit/s and 1 Mbit/s, the time the controller's loop spends on logging per
 cycle (queueing and serialising; ``log_cost_us`` in run.json), the CPU share of the two
 log sinks, and the share of the host's CPU time a hypervisor stole during the floor and
-during the run (``/proc/stat``'s steal: the noise the VM adds). The markdown table goes to
+during the run (``/proc/stat``'s steal: the noise the VM adds), and how fast the host ran
+Python before the floors and after the run (:func:`benchmarks.common.python_speed_us`: a
+hypervisor can slow a virtual CPU for seconds without counting it as stolen; compare rows
+at like speeds). The markdown table goes to
 stdout and to ``docs/benchmarks/timing.md`` (``timing-rt.md``, ``timing-rt-idle-poll.md``).
 Other arguments go to ``wmr-hil run``; with ``--rt`` (and ``--idle-poll``) the floor takes
 the same real-time policy.
@@ -31,7 +34,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import POLICY_FLAGS, free_port, publish
+from benchmarks.common import POLICY_FLAGS, free_port, publish, python_speed_us
 from logs.summary import summarize_run
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
@@ -51,6 +54,7 @@ watchdog_s = 1.0
 
 def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]:
     """Measure the floors and one real-time run at ``rate`` Hz; return the figures."""
+    speed_before = python_speed_us()
     floor, chain = (json.loads(subprocess.run(
         [sys.executable, "-m", module, "--rate", str(rate), "--duration", str(duration),
          *(flag for flag in POLICY_FLAGS if flag in extra)],
@@ -63,10 +67,11 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]
            str(duration), "--config", str(config), "--bus-kwargs", f"port={free_port()}",
            "--out", str(out), *extra]
     result = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    speed = {"before": speed_before, "after": python_speed_us()}
     if result.returncode != 0:  # a row of its own: the other rates are still measured
         errors = [line for line in result.stderr.splitlines() if "error" in line]
         return {"rate": rate, "floor": floor, "chain": chain, "duration": duration,
-                "folder": str(out),
+                "folder": str(out), "python_speed_us": speed,
                 "failed": (errors or result.stderr.strip().splitlines() or ["?"])[-1]}
     summary = summarize_run(out)
     run = json.loads((out / "run.json").read_text())
@@ -83,12 +88,17 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]
         "sinks": (run.get("controller_log_sink") or {}, run.get("plant_log_sink") or {}),
         "duration": duration,
         "first_sync_s": run["controller_stats"]["launch_to_first_sync_s"],
-        "folder": str(out),
+        "folder": str(out), "python_speed_us": speed,
     }
 
 
 def _percent(share: float | None) -> str:
     return "n/a" if share is None else f"{100 * share:.1f} %"
+
+
+def _speed(speed: dict[str, list[float]]) -> str:
+    """The slowest CPU's :func:`~benchmarks.common.python_speed_us` before and after."""
+    return f"{max(speed['before']):.0f} / {max(speed['after']):.0f}"
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
@@ -97,7 +107,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             "p99.9 / max [µs] | p99 ÷ floor | misses rig / floor | SYNC→torque p50 / p99 "
             "[µs] (exchange floor) | CPU controller / plant | RSS controller / plant [MiB] | launch→1st SYNC "
             "[s] | bus load 500k / 1M | loop's logging p50 / p99 / p99.9 [µs], wall (CPU) | "
-            "log sinks' CPU controller / plant | host CPU stolen floor / rig |")
+            "log sinks' CPU controller / plant | host CPU stolen floor / rig | "
+            "Python speed before / after [µs per 1000 steps] |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for r in rows:
         if "failed" in r:
@@ -131,7 +142,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             f"{100 * sc.get('cpu_s', float('nan')) / dur:.0f} % / "
             f"{100 * sp.get('cpu_s', float('nan')) / dur:.0f} % | "
             f"{_percent(f.get('host_cpu_steal_share'))} / "
-            f"{_percent(t.get('host_cpu_steal_share'))} |")
+            f"{_percent(t.get('host_cpu_steal_share'))} | {_speed(r['python_speed_us'])} |")
     return "\n".join(lines)
 
 
