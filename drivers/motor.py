@@ -236,16 +236,20 @@ class MotorDriver(abc.ABC):
         :param pump: receives frames for up to the given seconds (and :meth:`handle` s them)
         :param timeout_s: how long the drives get to confirm [s]
         :raises DriverFaultError: when they do not confirm in time (one line, naming the
-            drive and its decoded errors); the drives are disarmed first
+            drive and its decoded errors); the drives are disarmed first, as they are when
+            ``pump`` raises (KeyboardInterrupt: a stop requested meanwhile)
         """
         self._send_all(self._arm_frames())
         deadline = time.perf_counter() + timeout_s
-        while not self._arm_confirmed():
-            if time.perf_counter() > deadline:
-                self._send_all(self._disarm_frames())
-                raise DriverFaultError(self._arm_failure(timeout_s))
-            self._send_all(self._keepalive_frames())
-            pump(0.02)
+        try:
+            while not self._arm_confirmed():
+                if time.perf_counter() > deadline:
+                    raise DriverFaultError(self._arm_failure(timeout_s))
+                self._send_all(self._keepalive_frames())
+                pump(0.02)
+        except BaseException:  # a timeout, or a stop requested while the drives arm
+            self._send_all(self._disarm_frames())
+            raise
         self.armed = True
         self._clipping = [False, False]
 

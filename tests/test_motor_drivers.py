@@ -306,6 +306,22 @@ def test_a_closed_loop_heartbeat_from_before_the_request_does_not_confirm_the_ar
         drives.arm(script.pump, 0.1)
 
 
+def test_a_stop_requested_while_the_drives_arm_sets_them_idle() -> None:
+    drives, rec, script = odrive()
+    script.fail, script.error = 0, 0  # node 0 never confirms: the host keeps waiting
+
+    def pump(timeout: float) -> None:
+        script.pump(timeout)
+        raise KeyboardInterrupt  # drivers.cli.StopRequest.check, in the node's receive
+
+    with pytest.raises(KeyboardInterrupt):
+        drives.arm(pump, 1.0)
+    last = decoded(script.codec, rec.sent[-2:])
+    assert [(n, name, v) for n, name, v in last] == [
+        (n, "Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE}) for n in (0, 1)]
+    assert not drives.armed
+
+
 @pytest.mark.parametrize("version, error, names", [
     ("0.6", int(ODriveError.DC_BUS_UNDER_VOLTAGE | ODriveError.WATCHDOG_TIMER_EXPIRED),
      "axis errors DC_BUS_UNDER_VOLTAGE, WATCHDOG_TIMER_EXPIRED"),
