@@ -116,7 +116,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             lines.append(
                 f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / "
                 f"{f['lateness_p99_us']:.0f} / {f['lateness_p999_us']:.0f} / "
-                f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |")
+                f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |"
+                + " |" * (head.count("|") - 5) + f" {_speed(r['python_speed_us'])} |")
             continue
         f, t, ch = r["floor"], r["timing"], r["chain"]
         c, p = r["controller"], r["plant"]

@@ -49,6 +49,7 @@ from controller.timing import DeadlineClock
 from controller.trajectories import Reference, Trajectory
 from drivers import protocol
 from drivers.bus import FrameBus
+from drivers.cli import STOP_POLL_S
 from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.motor import WHEELS, WheelSample, driver_class, make_driver
 from drivers.protocol import EstopReason, NodeId, NodeState
@@ -69,8 +70,6 @@ MAX_LOG_BACKLOG = 20000
 BACKLOG_WAIT_S = 0.005
 #: heartbeat period of the controller node [s]
 HEARTBEAT_S = 0.1
-#: the longest one wait for frames blocks before the node checks for a stop request [s]
-STOP_POLL_S = 0.05
 #: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
 #: (a fix 30 ms old replays 30 cycles, ~0.2-0.5 ms: alone it made the cycle overrun)
 FIX_BUDGET_S = 50e-6
@@ -183,6 +182,7 @@ class ControllerNode:
                  check_stop: Callable[[], None] = lambda: None) -> None:
         self.bus = bus
         self.check_stop = check_stop
+        self._stopped = False  # safe_stop was called
         self.log = log
         self.description = description
         self.trajectory = trajectory
@@ -292,8 +292,9 @@ class ControllerNode:
         return ref, sync
 
     def _receive(self, timeout: float) -> None:
-        """Handle the frames that arrive within ``timeout`` [s] (at most :data:`STOP_POLL_S`),
-        after ``check_stop``: every wait of the node passes here, at least every 50 ms."""
+        """Handle the frames that arrive within ``timeout`` [s], at most
+        :data:`~drivers.cli.STOP_POLL_S`, after ``check_stop``: every wait for frames passes
+        here."""
         self.check_stop()
         for msg in self.bus.recv_all(min(timeout, STOP_POLL_S)):
             self._handle(msg)
@@ -405,10 +406,13 @@ class ControllerNode:
         return self.drives.armed
 
     def safe_stop(self, reason: str, *, estop: EstopReason | None = None) -> None:
-        """Command zero torque, optionally E-stop, and disarm. Safe to call twice."""
+        """Command zero torque, optionally E-stop, and disarm. Safe to call twice; the first
+        call's ``reason`` is the run's exit reason, also when the drives were never armed."""
+        if not self._stopped:
+            self._stopped = True
+            self.stats.exit_reason = reason
         if not self.drives.disarm(estop=estop):
             return
-        self.stats.exit_reason = reason
         self.log.event(self.log_time_ns(), "INFO" if estop is None else "ERROR", "disarmed",
                        f"zero torque and disarm: {reason}")
 

@@ -3,7 +3,8 @@
 The bus flags come from :func:`drivers.bus.add_bus_arguments`; this module adds the run
 flags of DESIGN.md (``--config``, ``--duration``, ``--rate``, ``--lockstep``, ``--seed``,
 ``--out`` …), merges them with the ``[run]`` table of a config file (flags win), and maps
-exceptions to one-line messages and exit statuses in one place (:func:`run_main`).
+exceptions to one-line messages and exit statuses in one place (:func:`run_main`). A stop
+by signal is a request the loops honour at safe points (:class:`StopRequest`).
 """
 
 from __future__ import annotations
@@ -255,26 +256,42 @@ def process_usage() -> dict[str, float]:
             "peak_rss_mib": usage.ru_maxrss / 1024.0}
 
 
+#: the longest a loop blocks before it checks for a stop request [s] (:class:`StopRequest`)
+STOP_POLL_S = 0.05
+
+
 class StopRequest:
     """SIGINT and SIGTERM as a request to stop, honoured where a loop calls :meth:`check`.
 
     Left to Python, SIGINT raises KeyboardInterrupt wherever the process happens to be:
     between counting a rejected frame and logging it, say, or between the two torque
     frames. Installed, the handlers only note the signal, and :meth:`check` raises
-    KeyboardInterrupt at a point where nothing is half done; the loops call it at least
-    every 50 ms. Signals after the first are noted too, so that the stop's own clean-up
-    (zero torque, finished logs) runs to its end.
+    KeyboardInterrupt at a point where nothing is half done; the loops call it every
+    :data:`STOP_POLL_S`, or once a control period where that is longer (below 20 Hz). The
+    second signal is only noted too, so that the stop's own clean-up (zero torque, finished
+    logs) runs to its end; the third raises KeyboardInterrupt at once, for a clean-up that
+    hangs. A SIGINT ignored from the start (a background job of a shell without job
+    control) stays ignored.
     """
+
+    #: the signal that stops the clean-up too
+    FORCE_AT = 3
 
     def __init__(self) -> None:
         #: the first signal received, or None
         self.signum: int | None = None
+        #: signals received
+        self.count = 0
         for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, self._note)
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                signal.signal(signum, self._note)
 
     def _note(self, signum: int, frame: FrameType | None) -> None:
+        self.count += 1
         if self.signum is None:
             self.signum = signum
+        if self.count >= self.FORCE_AT:
+            raise KeyboardInterrupt
 
     def check(self) -> None:
         """:raises KeyboardInterrupt: once a stop was requested"""

@@ -37,6 +37,7 @@ import can
 
 from drivers import protocol
 from drivers.bus import FrameBus
+from drivers.cli import STOP_POLL_S
 from drivers.protocol import NodeId
 from logs.schemas import pose_in_frame
 from logs.writer import LogWriter
@@ -290,8 +291,12 @@ class PlantNode:
 
     def serve(self, stop_after_s: float | None = None, *,
               check_stop: Callable[[], None] = lambda: None) -> None:
-        """Serve until ``stop_after_s`` of plant time, or until ``check_stop``, called on each
-        pass (at least every 50 ms), raises (KeyboardInterrupt).
+        """Serve until ``stop_after_s`` of plant time, or until ``check_stop`` raises.
+
+        :param check_stop: called on each pass, at least every
+            :data:`~drivers.cli.STOP_POLL_S`; raises KeyboardInterrupt once a stop was
+            requested (:class:`drivers.cli.StopRequest`)
+        :raises KeyboardInterrupt: from ``check_stop``
 
         Real time: shortly before each expected SYNC the truth is integrated through the
         end of the period and the bus polled (see the module's docstring); logging is
@@ -304,7 +309,7 @@ class PlantNode:
                 self._catch_up(now)
                 self.send_heartbeats()
                 self.next_heartbeat = now + HEARTBEAT_S
-            timeout = 0.05 if self.lockstep else 0.01
+            timeout = STOP_POLL_S if self.lockstep else 0.01
             poll_until = 0.0
             if self.started and not self.lockstep:
                 prepare_at = self._next_sync(now) - self.prepare_s

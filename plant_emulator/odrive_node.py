@@ -225,7 +225,12 @@ class ODrivePlantNode:
     def serve(self, stop_after_s: float | None = None, *,
               check_stop: Callable[[], None] = lambda: None) -> None:
         """Run ticks on absolute deadlines until ``stop_after_s`` seconds of plant time, or
-        until ``check_stop``, called before each tick, raises (KeyboardInterrupt)."""
+        until ``check_stop`` raises.
+
+        :param check_stop: called before each tick; raises KeyboardInterrupt once a stop was
+            requested (:class:`drivers.cli.StopRequest`)
+        :raises KeyboardInterrupt: from ``check_stop``
+        """
         for drive in (NodeId.DRIVE_LEFT, NodeId.DRIVE_RIGHT):  # the axes switch the motors
             self.plant.nmt(NmtCommand.ARM, drive)
         self.t0 = time.perf_counter()
@@ -270,7 +275,8 @@ def serve_odrive(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
     and the ``odrive`` settings (:func:`odrive_settings`), and ``plant_stats`` at the end.
 
     :param announce: reports the bus choice
-    :param check_stop: raises KeyboardInterrupt once a stop is requested (:meth:`ODrivePlantNode.serve`)
+    :param check_stop: raises KeyboardInterrupt once a stop was requested
+        (:meth:`ODrivePlantNode.serve`)
     :returns: the exit status (0)
     :raises ConfigError: for lock-step, or bad ODrive settings
     """

@@ -1,10 +1,11 @@
 """Shared fixtures and helpers: a free UDP port per test for the host-local bus; a process's
-state from /proc; a controller node without a bus."""
+state from /proc; a controller node without a bus; the signal handlers kept."""
 
 from __future__ import annotations
 
 import signal
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
@@ -79,6 +80,15 @@ def process_group(pgid: int) -> list[int]:
             if int(fields[2]) == pgid and fields[0] not in "ZX":
                 members.append(int(entry.name))
     return members
+
+
+@pytest.fixture
+def keep_signal_handlers() -> Iterator[None]:
+    """Restore the SIGINT and SIGTERM handlers after a test that installs its own."""
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    yield
+    signal.signal(signal.SIGINT, handlers[0])
+    signal.signal(signal.SIGTERM, handlers[1])
 
 
 def offline_controller(log: LogWriter, *, cycles: int, lockstep: bool, period_s: float = 1e-3,

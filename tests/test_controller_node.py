@@ -1,12 +1,15 @@
-"""ControllerNode's safety checks, driven cycle by cycle without a bus."""
+"""ControllerNode's safety checks and stop requests, driven step by step without a bus."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 from controller.node import WATCHDOG_MIN_CYCLES
+from drivers.cli import STOP_POLL_S
 from drivers.errors import WatchdogError
 from drivers.motor import WheelSample
 from logs.writer import LogWriter
@@ -35,3 +38,35 @@ def test_sensor_watchdog_fires_on_silent_cycles_not_on_a_stall_of_the_loop(
             node._check_safety(start + limit_cycles - 1, (None, None), 0.0)
         assert node.stats.exit_reason == "sensor watchdog"
         assert limit_cycles > WATCHDOG_MIN_CYCLES
+
+
+def test_every_wait_for_frames_checks_for_a_stop_and_blocks_at_most_the_poll_time(
+        tmp_path: Path) -> None:
+    """The handshake and a lock-step wait for sensors (2 s) pass the stop check at least
+    every STOP_POLL_S; a stop ends them there, and the run's exit reason says so."""
+    timeouts: list[float | None] = []
+    checks = 0
+
+    def check_stop() -> None:
+        nonlocal checks
+        checks += 1
+        if checks == 5:
+            raise KeyboardInterrupt
+
+    with LogWriter(tmp_path / "controller.mcap") as log:
+        for wait in ("handshake", "sensors"):
+            timeouts.clear()
+            checks = 0
+            node = offline_controller(log, cycles=10, lockstep=True, period_s=PERIOD_S)
+            node.bus = SimpleNamespace(send=lambda msg: None, cycle_answered=lambda k: False,
+                                       recv_all=lambda timeout: timeouts.append(timeout) or [])
+            node.check_stop = check_stop
+            with pytest.raises(KeyboardInterrupt):
+                if wait == "handshake":
+                    node.handshake()
+                else:
+                    node._await_sensors(0, time.perf_counter())
+            node.safe_stop("interrupted")
+            assert len(timeouts) == 4, wait
+            assert all(t is not None and t <= STOP_POLL_S for t in timeouts), (wait, timeouts)
+            assert node.stats.exit_reason == "interrupted"

@@ -348,35 +348,33 @@ def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
         assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [6, 6, 6]
 
 
+@pytest.mark.usefixtures("keep_signal_handlers")
 def test_a_stop_signal_lets_the_node_finish_the_frames_in_hand(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """SIGTERM while a batch of frames is in hand: each is counted and logged, then the node
-    stops; a second signal during the clean-up is only noted."""
+    stops at its next check."""
     garbage = [can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False)
                for _ in range(50)]
     batches = [garbage]
+    calls = []
 
     def recv_all(timeout: float | None) -> list[can.Message]:
+        calls.append(timeout)
+        assert len(calls) < 100, "the node does not check for the stop request"
         if not batches:
             return []
         os.kill(os.getpid(), signal.SIGTERM)  # arrives while the node handles the batch
         return batches.pop()
 
-    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with can.Bus(interface="virtual", channel="plant-stop") as raw, \
             LogWriter(tmp_path / "plant.mcap") as log:
         bus = NodeBus(raw, "plant")
         monkeypatch.setattr(bus, "recv_all", recv_all)
         node = PlantNode(make_plant(), bus, log, period_s=PERIOD_S, lockstep=True)
-        try:
-            stop = StopRequest()
-            with pytest.raises(KeyboardInterrupt):
-                node.serve(check_stop=stop.check)
-            os.kill(os.getpid(), signal.SIGINT)
-            assert stop.signum == signal.SIGTERM
-        finally:
-            signal.signal(signal.SIGINT, handlers[0])
-            signal.signal(signal.SIGTERM, handlers[1])
+        stop = StopRequest()
+        with pytest.raises(KeyboardInterrupt):
+            node.serve(check_stop=stop.check)
+    assert len(calls) == 1
     assert sum(node.decoder.rejected.values()) == len(garbage)
     logged = list(read_messages(tmp_path / "plant.mcap", ["/bus/rejections"]))
     assert len(logged) == len(garbage)

@@ -173,11 +173,19 @@ def test_idle_poller_leaves_its_cpu_to_another_sched_idle_task() -> None:
         assert competitor.stdout is not None
         competitor.stdout.readline()
         poller_start, competitor_start = process_stat(pid)[1], process_stat(competitor.pid)[1]
-        time.sleep(1.0)
-        poller_ticks = process_stat(pid)[1] - poller_start
-        competitor_ticks = process_stat(competitor.pid)[1] - competitor_start
+        # the two share what other tasks leave of the CPU: wait for 50 ticks of it (0.5 s
+        # on an idle CPU), however long a loaded machine takes
+        end = time.monotonic() + 30.0
+        while True:
+            time.sleep(0.1)
+            poller_ticks = process_stat(pid)[1] - poller_start
+            competitor_ticks = process_stat(competitor.pid)[1] - competitor_start
+            if poller_ticks + competitor_ticks >= 50 or time.monotonic() > end:
+                break
         # equal shares without the yield; nearly all of it to the competitor with it
-        assert competitor_ticks > 4 * max(poller_ticks, 1), (poller_ticks, competitor_ticks)
+        assert poller_ticks + competitor_ticks >= 50, "the CPU was never free for 30 s"
+        assert poller_ticks < 0.2 * (poller_ticks + competitor_ticks), (poller_ticks,
+                                                                        competitor_ticks)
     finally:
         if competitor is not None:
             competitor.kill()
