@@ -117,7 +117,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
                 f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / "
                 f"{f['lateness_p99_us']:.0f} / {f['lateness_p999_us']:.0f} / "
                 f"{f['lateness_max_us']:.0f} | run failed: {r['failed']} |"
-                + " |" * (head.count("|") - 5) + f" {_speed(r['python_speed_us'])} |")
+                + " |" * (head.count("|") - 5)  # empty cells up to the speed column
+                + f" {_speed(r['python_speed_us'])} |")
             continue
         f, t, ch = r["floor"], r["timing"], r["chain"]
         c, p = r["controller"], r["plant"]

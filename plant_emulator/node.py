@@ -290,7 +290,7 @@ class PlantNode:
     # -- main loop ---------------------------------------------------------------------
 
     def serve(self, stop_after_s: float | None = None, *,
-              check_stop: Callable[[], None] = lambda: None) -> None:
+              check_stop: Callable[[], None]) -> None:
         """Serve until ``stop_after_s`` of plant time, or until ``check_stop`` raises.
 
         :param check_stop: called on each pass, at least every

@@ -223,7 +223,7 @@ class ODrivePlantNode:
     # -- main loop ----------------------------------------------------------------------
 
     def serve(self, stop_after_s: float | None = None, *,
-              check_stop: Callable[[], None] = lambda: None) -> None:
+              check_stop: Callable[[], None]) -> None:
         """Run ticks on absolute deadlines until ``stop_after_s`` seconds of plant time, or
         until ``check_stop`` raises.
 
@@ -268,7 +268,7 @@ class ODrivePlantNode:
 def serve_odrive(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
                  initial_state: Sequence[float], faults: FaultConfig, rt_text: str,
                  folder: Path, announce: Callable[[str], None] | None = None,
-                 check_stop: Callable[[], None] = lambda: None) -> int:
+                 check_stop: Callable[[], None]) -> int:
     """Open the bus, serve ``plant`` in ODrive mode until stopped, and write run.json.
 
     ``run.json`` gets the ``plant`` section of the native node plus ``drives = "odrive"``
