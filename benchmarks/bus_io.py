@@ -25,6 +25,7 @@ from benchmarks.common import (
     add_policy_arguments,
     free_port,
     measure,
+    provenance,
     publish,
     start_policy,
     zero_frame,
@@ -47,6 +48,7 @@ def main() -> None:
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/bus_io[-rt[-idle-poll]].md")
     args = parser.parse_args()
+    measured = provenance()
     flags, policy = start_policy(parser, args)
     port = free_port()
     node = NodeBus(HostLocalMulticastBus(port=port), "bench-controller")
@@ -88,7 +90,7 @@ def main() -> None:
     text = (f"Bus calls right after a wake-up at {args.rate:.0f} Hz on host-local udp_multicast, "
             f"{args.samples} samples each, {platform.machine()} "
             f"{platform.python_implementation()} {platform.python_version()}, python-can "
-            f"{can.__version__}, {policy}, `{command}`.\n\n" + "\n".join(lines) + "\n")
+            f"{can.__version__}, {policy}, {measured}, `{command}`.\n\n" + "\n".join(lines) + "\n")
     name = "-".join(["bus_io", *(flag[2:] for flag in flags)])
     publish(text, DOCS / f"{name}.md", args.write)
 

@@ -6,6 +6,7 @@ import argparse
 import math
 import os
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,6 +20,26 @@ from drivers.realtime import apply_policy
 
 #: the rig's real-time policy flags, as the benchmarks pass them on and name their tables
 POLICY_FLAGS = ("--rt", "--idle-poll")
+#: the code a benchmark measures: a change here makes a table's commit "+ changes"
+MEASURED_PATHS = ("benchmarks", "controller", "drivers", "logs", "plant_emulator", "wmr_hil")
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def provenance() -> str:
+    """Return "commit 264253c, 2026-12-18 08:21 UTC": the checkout and the time (now) a
+    table is measured on; "+ changes" marks uncommitted changes to :data:`MEASURED_PATHS`,
+    "commit unknown" a copy without git."""
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    git = ["git", "-C", str(_ROOT)]
+    try:
+        commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=True).stdout.strip()
+        changed = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no", "--",
+                                  *MEASURED_PATHS], capture_output=True, text=True,
+                                 check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return f"commit unknown, {stamp}"
+    return f"commit {commit}{' + changes' if changed else ''}, {stamp}"
 
 
 def free_port() -> int:

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
+from benchmarks.common import provenance
 from controller.estimator import PoseEKF, PoseFix
 from drivers.protocol import ImuStatus, NmtCommand
 from drivers.robot import RobotDescription, load_robot
@@ -549,10 +550,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if not (args.cost or args.consistency):
         parser.error("give --cost and/or --consistency")
     command = " ".join(sys.argv[1:] if argv is None else argv)
-    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     sections = [f"# Estimator benchmark (`python -m benchmarks.estimator {command}`)", "",
                 (f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python "
-                 f"{platform.python_version()}, {stamp}; other agents share the machine."), ""]
+                 f"{platform.python_version()}, {provenance()}; other agents share the machine."), ""]
     if args.cost:
         rows = measure_cost(min(args.duration, 10.0), args.repeat)
         sections += ["## Cost per cycle (in-process, gc disabled as in the loop)", "",

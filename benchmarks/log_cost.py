@@ -23,7 +23,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, measure, publish, start_policy
+from benchmarks.common import (
+    add_policy_arguments,
+    measure,
+    provenance,
+    publish,
+    start_policy,
+)
 from benchmarks.wake_cost import DOCS
 from controller.estimator import Estimate, Innovation, PoseEKF
 from controller.laws import Measurement, make_controller
@@ -46,6 +52,7 @@ def main() -> None:
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/log_cost[-rt[-idle-poll]].md")
     args = parser.parse_args()
+    measured = provenance()
     flags, policy = start_policy(parser, args)
     period = 1.0 / args.rate
     description = load_robot()
@@ -81,6 +88,7 @@ def main() -> None:
     text = (f"Logging of one controller cycle right after a wake-up at {args.rate:.0f} Hz "
             f"({args.samples} cycles; `_log_cycle` and `service`), {platform.machine()} "
             f"{platform.python_implementation()} {platform.python_version()}, {policy}, "
+            f"{measured}, "
             f"`{command}`.\n\n"
             "| p50 [µs] | p90 [µs] | p99 [µs] | p99.9 [µs] | max [µs] | target p99 [µs] |\n"
             "|---|---|---|---|---|---|\n"

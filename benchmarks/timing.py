@@ -34,7 +34,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import POLICY_FLAGS, free_port, publish, python_speed_us
+from benchmarks.common import POLICY_FLAGS, free_port, provenance, publish, python_speed_us
 from logs.summary import summarize_run
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
@@ -156,12 +156,13 @@ def main() -> None:
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/timing[-rt[-idle-poll]].md")
     args, extra = parser.parse_known_args()
+    measured = provenance()
     rows = [bench_rate(rate, args.duration, extra) for rate in args.rates]
     table = format_table(rows)
     text = (f"Real-time timing, {args.duration:.0f} s per rate, host-local udp_multicast, "
             "watchdogs widened to 1 s so that host stalls are measured, not fatal, "
             f"{platform.machine()} {platform.python_implementation()} "
-            f"{platform.python_version()}, "
+            f"{platform.python_version()}, {measured}, "
             f"`{shlex.join(['python', '-m', 'benchmarks.timing', *sys.argv[1:]])}`.\n\n"
             f"{table}\n")
     name = "-".join(["timing", *(flag[2:] for flag in POLICY_FLAGS if flag in extra)])

@@ -26,7 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import add_policy_arguments, measure, publish, start_policy
+from benchmarks.common import (
+    add_policy_arguments,
+    measure,
+    provenance,
+    publish,
+    start_policy,
+)
 from controller.timing import DeadlineClock
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
@@ -61,6 +67,7 @@ def main() -> None:
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/wake_cost[-rt[-idle-poll]].md")
     args = parser.parse_args()
+    measured = provenance()
     flags, policy = start_policy(parser, args)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -84,6 +91,7 @@ def main() -> None:
     text = (f"Cost of work right after a wake-up at {args.rate:.0f} Hz against a tight loop, "
             f"{args.samples} samples each, {platform.machine()} "
             f"{platform.python_implementation()} {platform.python_version()}, {policy}, "
+            f"{measured}, "
             f"`{command}`.\n\n"
             + "\n".join(lines) + "\n")
     name = "-".join(["wake_cost", *(flag[2:] for flag in flags)])
