@@ -260,7 +260,7 @@ class HostLocalMulticastBus(UdpMulticastBus):
         every other frame queued, in order (possibly none).
 
         One pass over the socket for all of them, instead of a :meth:`recv` each (its cost:
-        ``benchmarks.bus_io``; its effect on the rig: docs/timing.md); the bus's
+        ``benchmarks.bus_io``; its effect on the rig: docs/timing-notes.md); the bus's
         ``can_filters`` apply as in :meth:`recv`.
         """
         frames = self._unread
