@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from benchmarks.common import (
+    DOCS,
     add_policy_arguments,
     free_port,
     measure,
@@ -30,7 +31,6 @@ from benchmarks.common import (
     start_policy,
     zero_frame,
 )
-from benchmarks.wake_cost import DOCS
 from controller.timing import DeadlineClock
 from drivers.bus import HostLocalMulticastBus, NodeBus
 

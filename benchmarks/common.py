@@ -23,6 +23,8 @@ POLICY_FLAGS = ("--rt", "--idle-poll")
 #: the code a benchmark measures: a change here makes a table's commit "+ changes"
 MEASURED_PATHS = ("benchmarks", "controller", "drivers", "logs", "plant_emulator", "wmr_hil")
 _ROOT = Path(__file__).resolve().parent.parent
+#: where the benchmarks' tables and plots go (``--write``)
+DOCS = _ROOT / "docs" / "benchmarks"
 
 
 def provenance() -> str:

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from benchmarks.common import provenance
+from benchmarks.common import DOCS, provenance
 from controller.estimator import PoseEKF, PoseFix
 from drivers.protocol import ImuStatus, NmtCommand
 from drivers.robot import RobotDescription, load_robot
@@ -55,7 +55,6 @@ from logs.reader import read_topic_table
 from plant_emulator.plant import Plant
 from plant_emulator.scenarios import DEFAULT_INITIAL_OFFSET, initial_state, load_scenario
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
 PERIOD_S = 1.0e-3  # control period [s] (1 kHz)
 SPEED_GAIN_NMS = 5.0  # wheel-speed P gain of the in-process driver [N m s/rad]
 SETTLE_S = 1.0  # errors and NEES are evaluated from this time on [s]

@@ -24,13 +24,13 @@ from types import SimpleNamespace
 import numpy as np
 
 from benchmarks.common import (
+    DOCS,
     add_policy_arguments,
     measure,
     provenance,
     publish,
     start_policy,
 )
-from benchmarks.wake_cost import DOCS
 from controller.estimator import Estimate, Innovation, PoseEKF
 from controller.laws import Measurement, make_controller
 from controller.node import ControllerNode

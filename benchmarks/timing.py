@@ -34,12 +34,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import POLICY_FLAGS, free_port, provenance, publish, python_speed_us
+from benchmarks.common import (
+    DOCS,
+    POLICY_FLAGS,
+    free_port,
+    provenance,
+    publish,
+    python_speed_us,
+)
 from logs.summary import summarize_run
-
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
-
-
 
 #: watchdogs wide enough that a host stall is measured (as lateness and misses) instead of
 #: ending the run; the defaults (drive 100 ms, sensors 100 ms) are tested elsewhere

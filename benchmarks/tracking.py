@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import free_port, publish
+from benchmarks.common import DOCS, free_port, publish
 from logs.reader import read_topic_table
 from logs.summary import summarize_run
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "tracking.md"
+REPORT = DOCS / "tracking.md"
 TRAJECTORIES = ("circle", "figure-eight", "line")
 SCENARIOS = ("ideal", "default", "mismatch", "payload")
 CONTROLLERS = ("hierarchical", "hierarchical-paper", "kanayama-pi", "backstepping")
@@ -102,7 +102,7 @@ def main() -> None:
     parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time (2 cores: 2)")
-    parser.add_argument("--write", action="store_true", help=f"also write {DOCS}")
+    parser.add_argument("--write", action="store_true", help=f"also write {REPORT}")
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="wmr-tracking-"))
     cases = list(itertools.product(args.trajectories, args.scenarios, args.controllers))
@@ -118,7 +118,7 @@ def main() -> None:
             f"{args.seed}, EKF in the loop; steady-state window from 20 s (payload: 30 s). "
             f"`python -m benchmarks.tracking --duration {args.duration:.0f}`; run folders in "
             f"{root}.\n\n{table}\n")
-    publish(text, DOCS, args.write)
+    publish(text, REPORT, args.write)
 
 
 if __name__ == "__main__":

@@ -22,11 +22,11 @@ import struct
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
 from benchmarks.common import (
+    DOCS,
     add_policy_arguments,
     measure,
     provenance,
@@ -35,7 +35,6 @@ from benchmarks.common import (
 )
 from controller.timing import DeadlineClock
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks"
 #: values in the controller's row group of a plain cycle (cycle, reference, state, command,
 #: internals)
 ROW_VALUES = 70
