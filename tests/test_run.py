@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -46,6 +47,21 @@ def tolerant_config(tmp_path: Path) -> str:
 def wmr_hil(*argv: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "wmr_hil", *argv], capture_output=True,
                           text=True, timeout=timeout, check=False)
+
+
+def assert_every_slot_accounted_for(folder: Path, slots: int) -> None:
+    """Real time may skip slots on a loaded machine, but never silently: every slot of the
+    run is a cycle or counted as skipped by the cycle before it, and the plant answered and
+    logged each SYNC the controller sent."""
+    cycle = read_topic_table(folder / "controller.mcap", "/control/cycle")
+    truth = read_topic_table(folder / "plant.mcap", "/plant/truth")
+    seq, skipped = np.asarray(cycle["seq"]), np.asarray(cycle["skipped"])
+    assert seq.size > 0 and seq[0] == 0
+    np.testing.assert_array_equal(seq[1:], seq[:-1] + 1 + skipped[:-1])
+    assert seq[-1] < slots <= seq[-1] + 1 + skipped[-1]
+    np.testing.assert_array_equal(np.asarray(truth["seq"]), seq)
+    stats = json.loads((folder / "run.json").read_text())["controller_stats"]
+    assert (stats["cycles"], stats["skipped_slots"]) == (seq.size, int(skipped.sum()))
 
 
 def lockstep_run(out: Path, port: int, *extra: str) -> subprocess.CompletedProcess[str]:
@@ -267,8 +283,7 @@ def test_scenarios_run_in_real_time(tmp_path: Path, bus_port: int, scenario: str
                      tolerant_config(tmp_path), "--bus-kwargs", f"port={bus_port}", "--out",
                      str(tmp_path / scenario))
     assert result.returncode == 0, result.stderr
-    truth = read_topic_table(tmp_path / scenario / "plant.mcap", "/plant/truth")
-    assert truth["seq"].size > 2000  # real time may skip slots; most cycles are there
+    assert_every_slot_accounted_for(tmp_path / scenario, slots=3000)
 
 
 def test_rt_with_idle_poll_runs_pinned_and_leaves_no_poller(tmp_path: Path,
@@ -285,4 +300,4 @@ def test_rt_with_idle_poll_runs_pinned_and_leaves_no_poller(tmp_path: Path,
         match = re.search(rf"CPU {cpu} kept from idling \(idle poll, pid (\d+)\)", text)
         assert match, text
         assert process_ended(int(match[1])), f"the {process}'s idle poller outlived it"
-    assert run["controller_stats"]["cycles"] > 1000
+    assert_every_slot_accounted_for(tmp_path / "rt", slots=2000)
