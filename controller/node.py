@@ -68,6 +68,8 @@ SENSOR_NODES = (int(NodeId.IMU), int(NodeId.POSE_SENSOR))
 MAX_LOG_BACKLOG = 20000
 #: ... for up to this long [s], even at the cost of the next deadlines
 BACKLOG_WAIT_S = 0.005
+#: a drive fault's message names the loop's worst deadline miss in this long before it [s]
+RECENT_MISS_S = 1.0
 #: heartbeat period of the controller node [s]
 HEARTBEAT_S = 0.1
 #: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
@@ -229,6 +231,9 @@ class ControllerNode:
         self._held: tuple[WheelSample | None, WheelSample | None] = (None, None)
         self._hold_cycles = max(1, round(HOLD_S / period_s))
         self._last_cmd = (0.0, 0.0)
+        #: the cycle that missed its deadline worst in the last RECENT_MISS_S: (seq, the
+        #: slots skipped after it)
+        self._worst_miss: tuple[int, int] | None = None
         #: the law's diagnostic names, in the order of /control/internal's rows
         self._diagnostic_names: tuple[str, ...] = ()
         ch = log.channel
@@ -501,6 +506,10 @@ class ControllerNode:
             self.stats.skipped += missed
             if missed:
                 self.stats.deadline_misses += 1
+                worst = self._worst_miss
+                if (worst is None or missed >= worst[1]
+                        or (k - worst[0]) * self.period_s > RECENT_MISS_S):
+                    self._worst_miss = (k, missed)
             cpu_log = time.thread_time() if sample_cpu else 0.0
             t_log = time.perf_counter()
             self._log_cycle(k, t, ref, est, cmd, sent, wake - deadline,
@@ -661,7 +670,20 @@ class ControllerNode:
         fault = self.drives.fault(time.perf_counter(), self.safety.heartbeat_timeout_s)
         if fault is not None:
             self.safe_stop(fault.reason, estop=fault.estop)
-            raise fault.error
+            raise type(fault.error)(f"{fault.error}{self._recent_stall(k)}")
+
+    def _recent_stall(self, k: int) -> str:
+        """The loop's worst deadline miss within :data:`RECENT_MISS_S` before cycle ``k``,
+        as a clause for a drive's fault: a drive's command watchdog expires when the loop
+        stalls (on a virtual machine, often because the host stole the CPU)."""
+        if self._worst_miss is None:
+            return ""
+        seq, missed = self._worst_miss
+        if (k - seq) * self.period_s > RECENT_MISS_S:
+            return ""
+        return (f"; the loop fell {missed * self.period_s * 1e3:.0f} ms behind at cycle {seq} "
+                f"({missed} slot{'s' if missed != 1 else ''} skipped; the run's summary "
+                "shows the host's stolen CPU)")
 
     def stats_dict(self) -> dict[str, Any]:
         """The loop's and the drives' counts, for run.json."""

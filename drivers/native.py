@@ -123,8 +123,11 @@ class NativeDrives(MotorDriver):
                     "emulator is gone"), EstopReason.HEARTBEAT_LOST)
             if state in _BAD_STATES:
                 name = NodeState(state).name
+                flags = ", ".join(flag.name or "" for flag in protocol.ErrorBits
+                                  if error & flag) or "no error bits"
                 return DriveFault(f"drive {node} reports state {name}", DriverFaultError(
-                    f"drive {node} reports {name} (error bits 0x{error:04x})"))
+                    f"{NodeId(node).name.lower()} (node {node}) reports {name}: {flags} "
+                    f"(error bits 0x{error:04x})"))
         return None
 
     def fault_names(self) -> list[str]:

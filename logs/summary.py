@@ -578,11 +578,13 @@ def format_summary_table(summary: Mapping[str, Any]) -> str:
                 for process, reasons in fa["rejected_frames"].items()
                 for reason, count in reasons.items()}
     estimated = tr.get("pose") == "estimate"  # a run on real drives: no plant.mcap
+    settled = ("not settled" if tr["settle_time_s"] is None
+               else f"settled at {tr['settle_time_s']:.2f} s")
     tracking = (("of the EKF estimate (no plant.mcap): " if estimated else "")
                 + f"RMS position {_fmt(tr['rms_position_m'], 1000)} mm, max "
                 f"{_fmt(tr['max_position_m'], 1000)} mm, RMS heading "
                 f"{_fmt(tr['rms_heading_deg'], 1, '.3f')} deg (t >= "
-                f"{tr['window_start_s']:.1f} s); settled at {_fmt(tr['settle_time_s'])} s")
+                f"{tr['window_start_s']:.1f} s); {settled}")
     timing = ("lock-step (no wall-clock timing)" if ti["lockstep"] else
               f"lateness p50 {_fmt(ti['lateness_p50_us'], 1, '.0f')} / p99 "
               f"{_fmt(ti['lateness_p99_us'], 1, '.0f')} / max "

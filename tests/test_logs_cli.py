@@ -28,7 +28,7 @@ from logs.__main__ import main
 from logs.reader import read_messages, validate_log
 from logs.report import FIGURES, true_parameters
 from logs.schemas import SCHEMAS, TOPICS
-from logs.summary import RunLogs, frame_bits, settle_time, summarize_run
+from logs.summary import RunLogs, format_summary_table, frame_bits, settle_time, summarize_run
 from logs.writer import LogWriter, recover
 from tests.conftest import free_port
 from tests.vcan import harness
@@ -331,6 +331,18 @@ def test_settle_time_is_when_the_error_enters_the_band_for_good(
         error: list[float], expected: float | None) -> None:
     t = np.arange(10.0, 15.0)
     assert settle_time(t, np.array(error), band=0.05) == expected
+
+
+def test_summary_table_gives_the_settle_time_or_says_it_never_settled(
+        run_folder: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    status, out, _ = wmr_logs(capsys, "summary", run_folder, "--json")
+    assert status == 0
+    summary = json.loads(out)
+    settle = summary["tracking"]["settle_time_s"]
+    assert settle is not None  # the fixture's run settles
+    assert f"; settled at {settle:.2f} s" in format_summary_table(summary)
+    summary["tracking"]["settle_time_s"] = None
+    assert format_summary_table(summary).splitlines()[0].endswith("; not settled")
 
 
 # --- report -----------------------------------------------------------------------------------

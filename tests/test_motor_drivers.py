@@ -153,7 +153,7 @@ def test_native_faults_are_named_and_a_faulted_drive_stops_the_run() -> None:
     assert drives.fault_names() == ["drive_left: WATCHDOG"]
     fault = drives.fault(now=0.0, heartbeat_timeout_s=1e9)
     assert fault is not None and isinstance(fault.error, DriverFaultError)
-    assert str(fault.error) == "drive 2 reports FAULT (error bits 0x0001)"
+    assert str(fault.error) == "drive_left (node 2) reports FAULT: WATCHDOG (error bits 0x0001)"
 
 
 def test_unknown_backend_is_a_config_error() -> None:

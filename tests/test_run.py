@@ -98,13 +98,14 @@ def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
 
 
 def _start_realtime(tmp_path: Path, port: int, *, sigint_ignored: bool = False,
-                    new_session: bool = False
+                    new_session: bool = False, config: str | None = None
                     ) -> tuple[subprocess.Popen[str], dict[str, int]]:
-    """Start a 60 s real-time run; with ``sigint_ignored`` as a shell without job control
-    starts a background job (SIGINT ignored, which its children inherit); with
-    ``new_session`` in a process group of its own, as a terminal's foreground job."""
+    """Start a 60 s real-time run (with the tolerant config unless ``config``); with
+    ``sigint_ignored`` as a shell without job control starts a background job (SIGINT
+    ignored, which its children inherit); with ``new_session`` in a process group of its
+    own, as a terminal's foreground job."""
     command = [sys.executable, "-m", "wmr_hil", "run", "--duration", "60",
-               "--config", tolerant_config(tmp_path),
+               "--config", config or tolerant_config(tmp_path),
                "--bus-kwargs", f"port={port}", "--out", str(tmp_path / "rt")]
     if sigint_ignored:  # an ignored signal stays ignored across exec
         command = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', *command]
@@ -145,6 +146,34 @@ def test_sigkill_of_either_child_ends_the_run_with_a_one_line_error(
         os.kill(pids[other], 0)
 
 
+def test_a_stalled_controller_faults_the_drives_and_its_error_says_so(
+        tmp_path: Path, bus_port: int) -> None:
+    """The controller stopped (SIGSTOP) for five times the drives' 100 ms command watchdog,
+    as a host that steals its CPU stops it: the drives fault, the controller stops them
+    safely, its one line names the watchdog and the stall, and the summary follows."""
+    config = tmp_path / "stall.toml"  # the robot's own drive watchdog; wide loop watchdogs
+    config.write_text("[safety]\nsensor_timeout_s = 1.0\nheartbeat_timeout_s = 2.0\n")
+    proc, pids = _start_realtime(tmp_path, bus_port, config=str(config))
+    assert proc.poll() is None, f"the run ended before the stall: {proc.communicate()[1]}"
+    os.kill(pids["controller"], signal.SIGSTOP)
+    time.sleep(0.5)
+    os.kill(pids["controller"], signal.SIGCONT)
+    try:
+        stdout, stderr = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("wmr-hil run did not end on the drives' fault") from None
+    assert proc.returncode == 4, stderr  # README: 4 a drive fault
+    errors = [line for line in stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "Traceback" not in stderr, stderr
+    assert errors[0].startswith("wmr-controller: error: drive_")
+    assert "reports FAULT: WATCHDOG (error bits 0x0001)" in errors[0]
+    stall = re.search(r"the loop fell (\d+) ms behind at cycle \d+ \((\d+) slots skipped",
+                      errors[0])
+    assert stall and int(stall[1]) == int(stall[2]) >= 450, errors[0]  # 1 kHz: 1 ms a slot
+    assert "tracking" in stdout and "faults" in stdout, (stdout, stderr)
+
+
 @pytest.mark.parametrize("sigint_ignored", [False, True])
 def test_sigterm_to_the_supervisor_stops_both_children_with_finished_logs(
         tmp_path: Path, bus_port: int, sigint_ignored: bool) -> None:
@@ -165,9 +194,6 @@ def test_sigterm_to_the_supervisor_stops_both_children_with_finished_logs(
     # are in run.json, and both logs are finished
     run = json.loads((tmp_path / "rt" / "run.json").read_text())
     assert run["controller_stats"]["cycles"] > 0
-    for log in ("plant.mcap", "controller.mcap"):
-        with open(tmp_path / "rt" / log, "rb") as stream:
-            assert make_reader(stream, validate_crcs=True).get_summary() is not None
     for log in ("plant.mcap", "controller.mcap"):
         with open(tmp_path / "rt" / log, "rb") as stream:
             assert make_reader(stream, validate_crcs=True).get_summary() is not None

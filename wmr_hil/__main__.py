@@ -200,15 +200,16 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     status = _supervise(plant, ctrl, ctrl.stdout, live)
     if live:
         print(file=sys.stderr)
-    if status != 0 and status < 128:  # a fault: its message says what happened
+    if status == USAGE_STATUS:  # refused: its one line says why
         return status
-    # completed, or stopped by a signal (Ctrl-C): the logs are finished either way
+    # completed, stopped by a signal (Ctrl-C), or stopped safely by the controller on a
+    # fault (its message said which): the logs are finished in each case
     try:
         summary = summarize_run(RunLogs(folder, file_progress("wmr-hil run")))
     except WmrError as error:
         if status == 0:
             raise
-        print(f"wmr-hil: no summary of the interrupted run: {error}", file=sys.stderr)
+        print(f"wmr-hil: no summary of the stopped run: {error}", file=sys.stderr)
         return status
     update_run_json(folder, {"summary": summary})
     print(format_summary_table(summary))
