@@ -16,6 +16,11 @@ so that a SYNC after a gap does not wait for the gap's integration. When another
 the expected one comes, the answer is sampled anew from the last whole substep, and the
 prepared answer's pose fixes go with it. Plant time starts at the first SYNC and runs on the
 controller's schedule as the earliest SYNC arrivals show it (the first may come late).
+A cycle's pose-fix frames (delayed measurements, whose frames name the cycle they were
+sampled in) go out once both of its torque frames are in, off the controller's
+SYNC-to-torque path: sent ahead of the encoder frames they cost the cycles that carried them
+60-140 µs of latency, p50 (docs/timing-notes.md); when no torques come, they follow the next
+SYNC's answer. In lock-step they go ahead of the cycle's frames, so that cycle k consumes them.
 
 With ``busy_wait`` (the default scheduling: no ``--rt``) the plant polls between its poll
 windows too, for as long as SYNCs keep coming: on a virtual machine a process that sleeps
@@ -99,6 +104,10 @@ class PlantNode:
         #: real time: the answer to the expected SYNC, made at the prepare point: (seq,
         #: pose-fix frames, the cycle's frames)
         self._prepared: tuple[int, list[can.Message], list[can.Message]] | None = None
+        #: real time: the pose-fix frames of the last SYNC's cycle, until both of its torque
+        #: frames are in (bit 0 left, bit 1 right in ``_torques_in``)
+        self._held_fixes: list[can.Message] = []
+        self._torques_in = 0
         self.next_heartbeat = 0.0
         self.hb_counter = 0
         self.frames_by_reason: dict[str, int] = {}
@@ -172,6 +181,10 @@ class PlantNode:
             wheel = 0 if name == "TORQUE_L" else 1
             self.plant.command_torque(wheel, float(values["torque"]),
                                       bool(int(values["flags"]) & 1), int(values["seq"]))
+            if self._held_fixes and int(values["seq"]) == self.last_seq & 0xFFFF:
+                self._torques_in |= 1 << wheel
+                if self._torques_in == 0b11:  # the controller's cycle is done: release them
+                    self._send_held_fixes()
         elif name == "NMT":
             self.plant.nmt(int(values["command"]), int(values["node"]))
         elif name == "ESTOP":
@@ -214,16 +227,25 @@ class PlantNode:
             fixes, frames = self._answer(seq)
             if prepared is not None:  # a skipped SYNC's fixes are still measurements
                 fixes = prepared[1] + fixes
-        # Heartbeats and fixes go before the per-cycle frames: the controller completes a
-        # cycle on the latter, so in lock-step everything of cycle k is consumed in cycle k.
-        if self.lockstep and seq % max(1, round(HEARTBEAT_S / self.period_s)) == 0:
-            self.send_heartbeats()
         send = self.bus.send
-        for msg in fixes:
-            send(msg)
+        if self.lockstep:
+            # heartbeats and fixes before the per-cycle frames: the controller completes a
+            # cycle on the latter, so everything of cycle k is consumed in cycle k
+            if seq % max(1, round(HEARTBEAT_S / self.period_s)) == 0:
+                self.send_heartbeats()
+            for msg in fixes:
+                send(msg)
         for msg in frames:
             send(msg)
+        if not self.lockstep:
+            self._send_held_fixes()  # the last cycle's, whose torques did not come
+            self._held_fixes, self._torques_in = fixes, 0
         self._log_cycle(seq)
+
+    def _send_held_fixes(self) -> None:
+        for msg in self._held_fixes:
+            self.bus.send(msg)
+        self._held_fixes = []
 
     def _answer(self, seq: int) -> tuple[list[can.Message], list[can.Message]]:
         """Sample the sensors now for SYNC ``seq``; return the pose-fix frames and the

@@ -256,6 +256,14 @@ def test_initial_offset_is_in_the_reference_start_frame() -> None:
     assert x[5:] == [0.0, 0.0]
 
 
+def drain(bus: can.BusABC) -> list[can.Message]:
+    """Every frame ``bus`` has received."""
+    frames = []
+    while (msg := bus.recv(0.05)) is not None:
+        frames.append(msg)
+    return frames
+
+
 def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
         tmp_path: Path) -> None:
     plant = make_plant()
@@ -292,18 +300,21 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
             assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [3, 3, 3]
             assert node._prepared is None
             # SYNC 5 when 4 was expected (the controller skipped a slot): a new sample, and
-            # the prepared answer's pose fixes go too
+            # the prepared answer's pose fixes go too, once both torques of cycle 5 are in
             assert node._next_sync(next_sync) == pytest.approx(next_sync + PERIOD_S, abs=1e-9)
             node._catch_up(node._next_sync(next_sync) - node.prepare_s)
             assert node._prepared is not None and node._prepared[0] == 4
             fix = node._frame("POSE_FIX_XY", {"x": 1.0, "y": 2.0, "seq": 4})
             node._prepared = (4, [fix], node._prepared[2])
             node.on_sync(5, next_sync + 2 * PERIOD_S)
-            answer = []
-            while (msg := controller.recv(0.2)) is not None:
-                answer.append(msg)
-            assert answer[0].data == fix.data
-            assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [5, 5, 5]
+            assert [decoder.decode(m)[1]["seq"] for m in drain(controller)] == [5, 5, 5]
+            for name, seq in (("TORQUE_L", 4), ("TORQUE_L", 5)):  # a stale one, then left
+                node.handle(protocol.make_message(name, {"torque": 0.0, "seq": seq,
+                                                         "flags": 0}))
+                assert drain(controller) == []
+            node.handle(protocol.make_message("TORQUE_R", {"torque": 0.0, "seq": 5,
+                                                           "flags": 0}))
+            assert [m.data for m in drain(controller)] == [fix.data]
 
 
 def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
@@ -335,17 +346,20 @@ def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
             closed = at + node.sync_poll_s + 1e-6
             node._catch_up(closed)
             assert node._expected(closed) == seq + 1
-        # SYNC 6 on time gets the answer made at its prepare point, the fix of slot 3 first
+        # SYNC 6 on time gets the answer made at its prepare point; the fix of slot 3 is
+        # held for cycle 6's torques, and, as none come, follows SYNC 7's answer
         at = base + 6 * PERIOD_S
         node._catch_up(at - node.prepare_s)
         prepared = node._prepared
         assert prepared is not None and prepared[0] == 6
         assert node.substeps_done == 6 * substeps
         node.on_sync(6, at)
-        answer = [controller.recv(1.0) for _ in prepared[1] + prepared[2]]
-        assert [m.data for m in answer] == [m.data for m in prepared[1] + prepared[2]]
-        assert answer[0].data == fix.data
-        assert [decoder.decode(m)[1]["seq"] for m in answer[-3:]] == [6, 6, 6]
+        assert [m.data for m in drain(controller)] == [m.data for m in prepared[2]]
+        assert [decoder.decode(m)[1]["seq"] for m in prepared[2]] == [6, 6, 6]
+        node.on_sync(7, at + PERIOD_S)
+        answer = drain(controller)
+        assert [decoder.decode(m)[1]["seq"] for m in answer[:3]] == [7, 7, 7]
+        assert [m.data for m in answer[3:]] == [fix.data]
 
 
 @pytest.mark.usefixtures("keep_signal_handlers")
