@@ -174,6 +174,19 @@ def test_a_stalled_controller_faults_the_drives_and_its_error_says_so(
     assert "tracking" in stdout and "faults" in stdout, (stdout, stderr)
 
 
+def test_a_run_that_never_started_ends_on_its_one_line_without_a_summary(
+        tmp_path: Path, bus_port: int) -> None:
+    """Every heartbeat of the left drive lost on the bus: the controller's handshake times
+    out before the first cycle, and no summary of cycles that never ran follows."""
+    result = wmr_hil("run", "--duration", "3", "--faults",
+                     "plant.drop=1,plant.ids=HEARTBEAT_DRIVE_LEFT", "--bus-kwargs",
+                     f"port={bus_port}", "--out", str(tmp_path / "x"), timeout=120)
+    assert result.returncode == 3, result.stderr  # README: 3 a watchdog
+    errors = [line for line in result.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "no heartbeat from the plant (drive_left) within" in errors[0]
+    assert result.stdout == ""
+
+
 @pytest.mark.parametrize("sigint_ignored", [False, True])
 def test_sigterm_to_the_supervisor_stops_both_children_with_finished_logs(
         tmp_path: Path, bus_port: int, sigint_ignored: bool) -> None:

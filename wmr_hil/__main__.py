@@ -212,7 +212,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         print(f"wmr-hil: no summary of the stopped run: {error}", file=sys.stderr)
         return status
     update_run_json(folder, {"summary": summary})
-    print(format_summary_table(summary))
+    if status == 0 or summary["timing"]["cycles"]:  # not for a run that never started
+        print(format_summary_table(summary))
     return status
 
 
