@@ -148,15 +148,17 @@ def test_sigkill_of_either_child_ends_the_run_with_a_one_line_error(
 
 def test_a_stalled_controller_faults_the_drives_and_its_error_says_so(
         tmp_path: Path, bus_port: int) -> None:
-    """The controller stopped (SIGSTOP) for five times the drives' 100 ms command watchdog,
-    as a host that steals its CPU stops it: the drives fault, the controller stops them
-    safely, its one line names the watchdog and the stall, and the summary follows."""
-    config = tmp_path / "stall.toml"  # the robot's own drive watchdog; wide loop watchdogs
-    config.write_text("[safety]\nsensor_timeout_s = 1.0\nheartbeat_timeout_s = 2.0\n")
+    """The controller stopped (SIGSTOP) for three times the drives' command watchdog, as a
+    host that steals its CPU stops it: the drives fault, the controller stops them safely,
+    its one line names the watchdog and the stall, and the summary follows."""
+    config = tmp_path / "stall.toml"  # a 250 ms drive watchdog: a loaded host's own
+    config.write_text(  # 100 ms stalls do not end the run before the test's
+        "[safety]\nsensor_timeout_s = 2.0\nheartbeat_timeout_s = 3.0\n"
+        "[scenario.truth.drives]\nwatchdog_s = 0.25\n")
     proc, pids = _start_realtime(tmp_path, bus_port, config=str(config))
     assert proc.poll() is None, f"the run ended before the stall: {proc.communicate()[1]}"
     os.kill(pids["controller"], signal.SIGSTOP)
-    time.sleep(0.5)
+    time.sleep(0.75)
     os.kill(pids["controller"], signal.SIGCONT)
     try:
         stdout, stderr = proc.communicate(timeout=30)
@@ -170,7 +172,7 @@ def test_a_stalled_controller_faults_the_drives_and_its_error_says_so(
     assert "reports FAULT: WATCHDOG (error bits 0x0001)" in errors[0]
     stall = re.search(r"the loop fell (\d+) ms behind at cycle \d+ \((\d+) slots skipped",
                       errors[0])
-    assert stall and int(stall[1]) == int(stall[2]) >= 450, errors[0]  # 1 kHz: 1 ms a slot
+    assert stall and int(stall[1]) == int(stall[2]) >= 700, errors[0]  # 1 kHz: 1 ms a slot
     assert "tracking" in stdout and "faults" in stdout, (stdout, stderr)
 
 
