@@ -32,6 +32,11 @@ _TORQUE_FRAMES = ("TORQUE_L", "TORQUE_R")
 _BAD_STATES = (NodeState.FAULT, NodeState.ESTOP)
 
 
+def _error_names(error: int) -> list[str]:
+    """The names of the :class:`~drivers.protocol.ErrorBits` set in a heartbeat's ``error``."""
+    return [flag.name or "" for flag in protocol.ErrorBits if error & flag]
+
+
 def _frame(name: str, values: dict[str, float | int]) -> can.Message:
     return can.Message(arbitration_id=protocol.FRAME_BY_NAME[name].frame_id,
                        data=protocol.encode(name, values), is_extended_id=False)
@@ -123,8 +128,7 @@ class NativeDrives(MotorDriver):
                     "emulator is gone"), EstopReason.HEARTBEAT_LOST)
             if state in _BAD_STATES:
                 name = NodeState(state).name
-                flags = ", ".join(flag.name or "" for flag in protocol.ErrorBits
-                                  if error & flag) or "no error bits"
+                flags = ", ".join(_error_names(error)) or "no error bits"
                 return DriveFault(f"drive {node} reports state {name}", DriverFaultError(
                     f"{NodeId(node).name.lower()} (node {node}) reports {name}: {flags} "
                     f"(error bits 0x{error:04x})"))
@@ -135,8 +139,7 @@ class NativeDrives(MotorDriver):
         names = []
         for node in DRIVE_NODES:
             _, _, error = self.heartbeats.get(node, (0.0, 0, 0))
-            names += [f"{NodeId(node).name.lower()}: {flag.name}"
-                      for flag in protocol.ErrorBits if error & flag]
+            names += [f"{NodeId(node).name.lower()}: {flag}" for flag in _error_names(error)]
         return names
 
     # -- frames out --------------------------------------------------------------------
