@@ -97,9 +97,9 @@ class IdlePoller:
     halt-polling: a virtual CPU that halts pays for its next wake-up with an exit to the
     hypervisor and cold caches, and the loop's first microseconds after a sleep run 2-4x
     slower (``benchmarks.wake_cost``).
-    Any other task of the CPU preempts the poller at once, and it yields to the other
-    ``SCHED_IDLE`` tasks (the log sinks, which would otherwise get only half of what the
-    loops leave and fall behind); it burns the rest of the CPU's time. Made before the log
+    Any other task of the CPU but another ``SCHED_IDLE`` one preempts the poller at once
+    (the log sinks beside a real-time loop are ``SCHED_OTHER``: ``logs.writer.sink_policy``);
+    it burns the rest of the CPU's time. Made before the log
     writer (whose sink it must not inherit), started with :meth:`start`; it ends with
     :meth:`stop`, at the process's exit, or, if the process is killed, as soon as it sees
     that its parent is gone.
@@ -144,14 +144,14 @@ class IdlePoller:
 
 
 def _poll(parent: int, cpu: int, go: int) -> NoReturn:
-    """The poller's process: wait for the go (or the parent's end), then spin at SCHED_IDLE,
-    yielding to any other task of its CPU."""
+    """The poller's process: wait for the go (or the parent's end), then spin at SCHED_IDLE
+    on its CPU while the parent lives."""
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         os.sched_setaffinity(0, {cpu})
         os.read(go, 1)  # the go, or end of file when the parent is gone
         while os.getppid() == parent:
-            os.sched_yield()
+            pass
     finally:
         os._exit(0)
 

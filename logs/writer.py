@@ -20,10 +20,10 @@ processes:
   :data:`SEND_INTERVAL_S` an 8-byte write on a *doorbell* pipe tells the sink how far the
   ring is filled. Handing the bytes down the pipe itself cost the loop 60-70 us a batch (the
   kernel allocates the pipe's pages), ~10 us when written every cycle;
-* the log sink, a process forked when the file is opened and run at ``SCHED_IDLE`` (it never
-  takes a core from the loop), builds the MCAP records, closes chunks, compresses them and
-  writes the file, off the loop's process (a chunk close costs 0.25-4 ms: in the loop it was
-  the p99 of the logging cost).
+* the log sink, a process forked when the file is opened (at a policy that never takes a
+  core from the loop: :func:`sink_policy`), builds the MCAP records, closes chunks,
+  compresses them and writes the file, off the loop's process (a chunk close costs
+  0.25-4 ms: in the loop it was the p99 of the logging cost).
 
 Chunks are closed every ``chunk_flush_s`` of *log* time or at :data:`CHUNK_BYTES`, whichever
 comes first, and the file is flushed to the OS after each chunk. The sink finishes the file
@@ -1048,6 +1048,20 @@ class _LogSink:
             self._chunk_bytes = 0
 
 
+def sink_policy(loop_policy: int) -> int:
+    """The scheduling policy of a log sink forked by a loop running at ``loop_policy``.
+
+    Beside a real-time loop (``SCHED_FIFO``, ``SCHED_RR``: ``--rt``), which no normal task
+    can delay, ``SCHED_OTHER``: it then also takes the CPU from ``--idle-poll``'s busy loops
+    at once, which at ``SCHED_IDLE`` beside it took as much as it got and let it fall behind
+    in a slow phase of the host (docs/logs.md). Beside a normal loop, ``SCHED_IDLE``: the
+    sink only uses a core that the loop does not want.
+    """
+    if loop_policy in (os.SCHED_FIFO, os.SCHED_RR):
+        return os.SCHED_OTHER
+    return os.SCHED_IDLE
+
+
 def _detach_sink(keep: tuple[int, ...]) -> None:
     """Make the forked process a quiet background sink.
 
@@ -1055,9 +1069,7 @@ def _detach_sink(keep: tuple[int, ...]) -> None:
     writer's sink must see its pipe close), points stdin/stdout/stderr at /dev/null (a
     parent waiting for its child's output must not wait for the sink), ignores SIGINT and
     SIGTERM (Ctrl-C reaches the whole process group; the writer's own stop closes the pipe),
-    and trades the loop's scheduling and CPU pinning for ``SCHED_IDLE`` on every CPU: the
-    sink runs only on a core nothing else wants, so it never delays the loop or the plant
-    (it needs a few percent of one core; a backlog waits in the ring).
+    and trades the loop's scheduling and CPU pinning for :func:`sink_policy` on every CPU.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -1073,7 +1085,7 @@ def _detach_sink(keep: tuple[int, ...]) -> None:
         os.dup2(devnull, fd)
     os.close(devnull)
     with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        os.sched_setscheduler(0, sink_policy(os.sched_getscheduler(0)), os.sched_param(0))
     with contextlib.suppress(OSError, AttributeError):
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
     gc.enable()

@@ -799,6 +799,33 @@ def test_the_sink_ignores_ctrl_c_and_the_writer_still_finishes_the_file(
     assert len(list(read_messages(path))) == 100
 
 
+#: opens a log at the scheduling policy named in argv[1], prints its sink's policy once the
+#: sink has set it (it starts with the loop's)
+_SINK_POLICY_CHILD = """
+import os, sys, time
+from logs.writer import LogWriter
+policy = getattr(os, sys.argv[1])
+os.sched_setscheduler(0, policy, os.sched_param(os.sched_get_priority_min(policy)))
+with LogWriter(sys.argv[2]) as writer:
+    deadline = time.monotonic() + 10.0
+    while os.sched_getscheduler(writer.sink_pid) == policy and time.monotonic() < deadline:
+        time.sleep(0.01)
+    print(os.sched_getscheduler(writer.sink_pid))
+"""
+
+
+@pytest.mark.parametrize(("loop", "sink"), [("SCHED_FIFO", "SCHED_OTHER"),
+                                            ("SCHED_OTHER", "SCHED_IDLE")])
+def test_the_sink_runs_below_the_loop_but_above_the_idle_poller(
+        tmp_path: Path, loop: str, sink: str) -> None:
+    """Beside a real-time loop a normal task (the idle poller, at SCHED_IDLE, gives way to
+    it); beside a normal loop SCHED_IDLE."""
+    done = subprocess.run([sys.executable, "-c", _SINK_POLICY_CHILD, loop,
+                           str(tmp_path / "run.mcap")], capture_output=True, text=True,
+                          check=True, timeout=60)
+    assert int(done.stdout) == getattr(os, sink)
+
+
 def test_writers_close_in_any_order_each_sink_sees_only_its_own_pipe(tmp_path: Path) -> None:
     first = LogWriter(tmp_path / "a.mcap")
     second = LogWriter(tmp_path / "b.mcap")  # forked while the first's pipe is open

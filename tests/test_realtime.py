@@ -146,10 +146,10 @@ def test_check_realtime_refuses_a_user_without_rt_permission() -> None:
     assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
 
 
-#: a SCHED_IDLE busy loop on the given CPU, as a log sink is: prints its pid, spins for ever
-_IDLE_COMPETITOR = """
+#: a normal busy loop on the given CPU, as a log sink beside a real-time loop is: prints its
+#: pid, spins for ever
+_COMPETITOR = """
 import os, sys
-os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 os.sched_setaffinity(0, {int(sys.argv[1])})
 print(os.getpid(), flush=True)
 while True:
@@ -157,8 +157,8 @@ while True:
 """
 
 
-def test_idle_poller_leaves_its_cpu_to_another_sched_idle_task() -> None:
-    """A log sink runs at SCHED_IDLE too: the poller must not take half of its time."""
+def test_idle_poller_leaves_its_cpu_to_a_normal_task() -> None:
+    """A log sink beside a real-time loop is SCHED_OTHER: the poller must not take its time."""
     parent = subprocess.Popen([sys.executable, "-c", _POLLER_PARENT], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True)
     assert parent.stdin is not None and parent.stdout is not None
@@ -168,7 +168,7 @@ def test_idle_poller_leaves_its_cpu_to_another_sched_idle_task() -> None:
         parent.stdin.write("go\n")
         parent.stdin.flush()
         assert parent.stdout.readline().strip() == "started"
-        competitor = subprocess.Popen([sys.executable, "-c", _IDLE_COMPETITOR, str(cpu)],
+        competitor = subprocess.Popen([sys.executable, "-c", _COMPETITOR, str(cpu)],
                                       stdout=subprocess.PIPE, text=True)
         assert competitor.stdout is not None
         competitor.stdout.readline()
@@ -182,10 +182,10 @@ def test_idle_poller_leaves_its_cpu_to_another_sched_idle_task() -> None:
             competitor_ticks = process_stat(competitor.pid)[1] - competitor_start
             if poller_ticks + competitor_ticks >= 50 or time.monotonic() > end:
                 break
-        # equal shares without the yield; nearly all of it to the competitor with it
+        # weights of 3 against 1024: the competitor gets nearly all of it
         assert poller_ticks + competitor_ticks >= 50, "the CPU was never free for 30 s"
-        assert poller_ticks < 0.2 * (poller_ticks + competitor_ticks), (poller_ticks,
-                                                                        competitor_ticks)
+        assert poller_ticks < 0.05 * (poller_ticks + competitor_ticks), (poller_ticks,
+                                                                         competitor_ticks)
     finally:
         if competitor is not None:
             competitor.kill()
