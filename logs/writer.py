@@ -42,7 +42,9 @@ import contextlib
 import gc
 import math
 import mmap
+import operator
 import os
+import re
 import signal
 import struct
 import time
@@ -160,6 +162,22 @@ class _RowLayout:
         self.codes = codes
         self.constants = constants
         self.struct = struct.Struct("<" + codes)
+        # the message's JSON with a %s where each value goes, and which value goes in each:
+        # the values stand in as strings around a mark that no constant holds
+        stamp = "\0"
+        while orjson.dumps(stamp)[1:-1] in encode_message(constants):
+            stamp += "\1"
+        mark = re.escape(orjson.dumps(stamp)[1:-1])
+        order: list[int] = []
+
+        def slot(match: re.Match[bytes]) -> bytes:
+            order.append(int(match[1]))
+            return b"%s"
+
+        self._template = re.sub(b'"' + mark + rb"(\d+)" + mark + b'"', slot, encode_message(
+            self._message([f"{stamp}{i}{stamp}" for i in range(len(codes))])
+        ).replace(b"%", b"%%"))
+        self._pick = operator.itemgetter(*order)
 
     @classmethod
     def from_schema(cls, schema: Mapping[str, Any], names: Sequence[str],
@@ -174,6 +192,9 @@ class _RowLayout:
             If a name is unknown or repeated, a field cannot be packed (strings, open-length
             arrays: pass them as ``constants``), or a required field is missing.
         """
+        if not names:
+            raise ValueError(f'Expected at least one field for a row of "{schema.get("title")}"'
+                             f", but got none")
         fields: list[tuple[tuple[str, ...], int]] = []
         codes = ""
         for name in names:
@@ -261,8 +282,14 @@ class _RowLayout:
             i += count or 1
         raise ValueError(f'Expected a field "{name}" of type {kind}, but the row has none')
 
-    def message(self, values: Sequence[Any]) -> dict[str, Any]:
-        """The JSON message of one row's values, in the order of :attr:`fields`."""
+    def encode(self, values: Sequence[Any]) -> bytes:
+        """The JSON message of one row's values, in the order of :attr:`fields`: the bytes of
+        :func:`encode_message` for it, in about half the time (each value's JSON from one
+        ``orjson`` call over them all, filled into the message's template)."""
+        return self._template % self._pick(orjson.dumps(values)[1:-1].split(b","))
+
+    def _message(self, values: Sequence[Any]) -> dict[str, Any]:
+        """The message of one row's values, as a dictionary."""
         message = dict(self.constants)
         i = 0
         for path, count in self.fields:
@@ -991,12 +1018,12 @@ class _LogSink:
                 channel_id, layout = self._layouts[row_id]
                 values = layout.struct.unpack_from(payload, start)
                 start += layout.struct.size
-                self._add_message(channel_id, value, encode_message(layout.message(values)))
+                self._add_message(channel_id, value, layout.encode(values))
                 for pose_row, (ix, iy, ith, count, cond, every) in self._poses.get(row_id, ()):
                     if values[count] % every == 0 and (cond < 0 or values[cond]):
                         pose_channel, pose = self._layouts[pose_row]
-                        self._add_message(pose_channel, value, encode_message(pose.message(
-                            planar_pose_values(value, values[ix], values[iy], values[ith]))))
+                        self._add_message(pose_channel, value, pose.encode(
+                            planar_pose_values(value, values[ix], values[iy], values[ith])))
         elif op == _OP_MESSAGE:
             self._add_message(ident, value, payload)
         elif op == _OP_ROW_LAYOUT:

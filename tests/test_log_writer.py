@@ -16,6 +16,8 @@ from typing import Any
 import jsonschema
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Message
@@ -311,6 +313,35 @@ def test_rows_give_the_same_bytes_as_the_messages_they_stand_for(tmp_path: Path)
     validate_log(tmp_path / "rows.mcap")
 
 
+_ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=30, deadline=None)
+@given(rows=st.lists(st.tuples(st.integers(0, 2**63 - 1), _ANY_FLOAT,
+                               st.lists(_ANY_FLOAT, min_size=2, max_size=2),
+                               st.lists(_ANY_FLOAT, min_size=4, max_size=4), _ANY_FLOAT,
+                               st.booleans()), min_size=1, max_size=20),
+       sensor=st.text(max_size=8) | st.text(alphabet='%s"\\\0\1u0', max_size=8))
+def test_any_row_values_give_the_bytes_of_their_message(
+        tmp_path_factory: pytest.TempPathFactory,
+        rows: list[tuple[int, float, list[float], list[float], float, bool]],
+        sensor: str) -> None:
+    """The sink fills each value's JSON into its row's template: whatever the numbers (NaN,
+    infinities, exponents) and the constant string (quotes, %), the bytes are the
+    dictionary's."""
+    folder = tmp_path_factory.mktemp("rows")
+    fields = ("seq", "t", "innovation[2]", "S[4]", "nis", "accepted")
+    with LogWriter(folder / "dicts.mcap") as dicts, LogWriter(folder / "rows.mcap") as writer:
+        row_id = writer.row_channel("/estimator/innovation", fields,
+                                    constants={"sensor": sensor})
+        for k, (seq, t, innovation, s, nis, accepted) in enumerate(rows):
+            dicts.write(dicts.channel("/estimator/innovation"), k, {
+                "seq": seq, "t": t, "sensor": sensor, "innovation": innovation, "S": s,
+                "nis": nis, "accepted": accepted})
+            writer.write_row(row_id, k, (seq, t, *innovation, *s, nis, accepted))
+    assert (folder / "rows.mcap").read_bytes() == (folder / "dicts.mcap").read_bytes()
+
+
 def test_row_groups_give_the_same_bytes_as_their_rows_one_by_one(tmp_path: Path) -> None:
     topics = ROW_TOPICS[1:5]
     with LogWriter(tmp_path / "rows.mcap") as rows, LogWriter(tmp_path / "group.mcap") as group:
@@ -448,6 +479,8 @@ def test_row_layouts_must_cover_their_schema_exactly(tmp_path: Path) -> None:
             writer.row_channel("/estimator/innovation", ("seq", "t", "innovation[0]", "S[0]",
                                                          "nis", "accepted"),
                                constants={"sensor": "gyro"})
+        with pytest.raises(ValueError, match="at least one field for a row"):
+            writer.row_channel("/control/command", (), constants=dict(zip(fields, values)))
         with pytest.raises(ValueError, match='got "bogus"'):
             writer.row_channel("/control/command", (*fields, "bogus"), constants=constants)
         with pytest.raises(ValueError, match='got none: name it "innovation\\[n\\]"'):
