@@ -1079,7 +1079,7 @@ def sink_policy(loop_policy: int) -> int:
     """The scheduling policy of a log sink forked by a loop running at ``loop_policy``.
 
     Beside a real-time loop (``SCHED_FIFO``, ``SCHED_RR``: ``--rt``), which no normal task
-    can delay, ``SCHED_OTHER``: it then also takes the CPU from ``--idle-poll``'s busy loops
+    preempts, ``SCHED_OTHER``: it then also takes the CPU from ``--idle-poll``'s busy loops
     at once, which at ``SCHED_IDLE`` beside it took as much as it got and let it fall behind
     in a slow phase of the host (docs/logs.md). Beside a normal loop, ``SCHED_IDLE``: the
     sink only uses a core that the loop does not want.
