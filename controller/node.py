@@ -146,6 +146,9 @@ class RunStats:
     missing_sensor_cycles: int = 0
     stale_frames: int = 0
     duplicate_frames: int = 0
+    #: cycles that waited for the log sink (it fell behind) and how long in all [s]
+    log_sink_waits: int = 0
+    log_sink_wait_s: float = 0.0
     first_sync_wall: float | None = None
     exit_reason: str = "completed"
 
@@ -153,6 +156,7 @@ class RunStats:
         """Return the counts for run.json."""
         return {"cycles": self.cycles, "skipped_slots": self.skipped,
                 "deadline_misses": self.deadline_misses,
+                "log_sink_waits": self.log_sink_waits, "log_sink_wait_s": self.log_sink_wait_s,
                 "missing_sensor_cycles": self.missing_sensor_cycles,
                 "stale_frames": self.stale_frames, "duplicate_frames": self.duplicate_frames,
                 "first_sync_wall": self.first_sync_wall, "exit_reason": self.exit_reason}
@@ -499,6 +503,8 @@ class ControllerNode:
                 log_s = time.perf_counter() - t_log
                 log_cpu_s = time.thread_time() - cpu_log if sample_cpu else 0.0
                 headroom = self.period_s
+                self.stats.log_sink_waits += 1
+                self.stats.log_sink_wait_s += log_s
             nxt = (k + 1 if self.lockstep
                    else self.clock.next_slot(k, time.perf_counter() + headroom))
             missed = nxt - (k + 1)

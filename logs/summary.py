@@ -471,7 +471,8 @@ def summarize_run(folder: str | Path | RunLogs,
     rate = float(run.run_json.get("controller", {}).get("rate_hz", 0.0)) or (
         1e6 / float(np.median(cycle["period_us"])) if cycle["period_us"].size else 1000.0)
     frames, lengths = run.frame_rates(rate)
-    host = run.run_json.get("controller_stats", {}).get("host_cpu") or {}
+    stats = run.run_json.get("controller_stats", {})
+    host = stats.get("host_cpu") or {}
     timing = {
         "lockstep": run.lockstep,
         "cycles": int(cycle["seq"].size),
@@ -488,6 +489,8 @@ def summarize_run(folder: str | Path | RunLogs,
         "bus_load_1mbit": estimate_bus_load(frames, 1e6, lengths),
         "host_cpu_busy_share": host.get("busy_share"),
         "host_cpu_steal_share": host.get("steal_share"),
+        "log_sink_waits": stats.get("log_sink_waits"),
+        "log_sink_wait_s": stats.get("log_sink_wait_s"),
     }
     est = estimator_errors(run)
     rms_est_heading = _rms(est["etheta"])
@@ -540,6 +543,7 @@ KEY_FIGURES: tuple[tuple[str, str, str, float, str], ...] = (
     ("SYNC-to-torque p99 [us]", "timing", "latency_p99_us", 1.0, ".0f"),
     ("deadline misses", "timing", "deadline_misses", 1.0, "d"),
     ("skipped slots", "timing", "skipped_slots", 1.0, "d"),
+    ("waits for the log sink", "timing", "log_sink_waits", 1.0, "d"),
     ("bus load at 1 Mbit/s [%]", "timing", "bus_load_1mbit", 100.0, ".0f"),
     ("host CPU busy [%]", "timing", "host_cpu_busy_share", 100.0, ".0f"),
     ("host CPU stolen by the hypervisor [%]", "timing", "host_cpu_steal_share", 100.0, ".1f"),
@@ -601,7 +605,10 @@ def format_summary_table(summary: Mapping[str, Any]) -> str:
         ("tracking", tracking),
         ("timing", timing),
         ("deadlines", (f"{ti['deadline_misses']} misses in {ti['cycles']} cycles "
-                       f"({ti['skipped_slots']} slots skipped)")),
+                       f"({ti['skipped_slots']} slots skipped)" + (
+                           f"; the loop waited for the log sink {ti['log_sink_waits']} times, "
+                           f"{ti['log_sink_wait_s'] * 1e3:.0f} ms in all (both CPUs busy)"
+                           if ti["log_sink_waits"] else ""))),
         ("estimator", estimator),
         ("bus load", (f"{_fmt(ti['bus_load_1mbit'], 100, '.0f')} % of 1 Mbit/s, "
                       f"{_fmt(ti['bus_load_500k'], 100, '.0f')} % of 500 kbit/s")),

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
+import select
 import signal
 import subprocess
 import sys
@@ -12,6 +14,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 from mcap.reader import make_reader
 
@@ -95,6 +98,55 @@ def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
         a, b, c = ((tmp_path / n / log).read_bytes() for n in "abc")
         assert a == b, f"{log} differs between two runs with the same seed"
         assert a != c, f"{log} is the same for different seeds: the seed has no effect"
+
+
+def test_a_log_sink_that_falls_behind_makes_the_loop_wait_and_loses_nothing(
+        tmp_path: Path, bus_port: int) -> None:
+    """With the controller's log sink stopped, the loop keeps going until the backlog is
+    full (the 4 MiB ring, then MAX_LOG_BACKLOG records: in lock-step with the frames logged,
+    after about 5700 cycles), then waits for the sink each cycle instead of losing log
+    data; once the sink runs again the run completes, every cycle is in the log and the
+    summary counts the waits."""
+    bus = ["--bus-kwargs", f"port={bus_port}", "--lockstep", "--out", str(tmp_path)]
+    plant = subprocess.Popen([sys.executable, "-m", "plant_emulator", *bus],
+                             stderr=subprocess.PIPE, text=True)
+    ctrl = subprocess.Popen([sys.executable, "-m", "controller", *bus, "--duration", "10",
+                             "--log-frames", "--progress", "jsonl"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert ctrl.stdout is not None
+    sink = None
+    try:
+        deadline = time.monotonic() + 60
+        while sink is None:  # the controller's one child
+            assert time.monotonic() < deadline, "no log sink within 60 s"
+            time.sleep(0.05)
+            sink = next(iter(psutil.Process(ctrl.pid).children()), None)
+        sink.suspend()
+        t = 0.0
+        while t < 8.0:  # cycles of the run (lock-step: 1000 a second), well past the 5700
+            ready, _, _ = select.select([ctrl.stdout], [], [], 120)
+            assert ready, "no progress from the controller for 120 s"
+            line = ctrl.stdout.readline()
+            assert line, ctrl.stderr.read() if ctrl.stderr else "the controller ended"
+            t = json.loads(line)["t"]
+        sink.resume()
+        ctrl.communicate(timeout=300)
+    finally:
+        if sink is not None:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                sink.resume()
+        ctrl.kill()
+        ctrl.wait()
+        plant.send_signal(signal.SIGINT)
+        plant.wait(20)
+    assert ctrl.returncode == 0
+    stats = json.loads((tmp_path / "run.json").read_text())["controller_stats"]
+    assert stats["log_sink_waits"] > 1000 and stats["log_sink_wait_s"] > 0.0
+    summary = subprocess.run([sys.executable, "-m", "logs", "summary", str(tmp_path)],
+                             capture_output=True, text=True, timeout=120, check=True)
+    assert f"the loop waited for the log sink {stats['log_sink_waits']} times" in summary.stdout
+    cycle = read_topic_table(tmp_path / "controller.mcap", "/control/cycle")
+    assert list(cycle["seq"]) == list(range(10000))
 
 
 def _start_realtime(tmp_path: Path, port: int, *, sigint_ignored: bool = False,
