@@ -64,7 +64,8 @@ SENSOR_FRAMES = ("ESTOP", "IMU", "POSE_FIX_XY", "POSE_FIX_HEADING", "HEARTBEAT_I
                  "HEARTBEAT_POSE_SENSOR")
 #: native sensor nodes whose heartbeats the handshake waits for (synchronous drives)
 SENSOR_NODES = (int(NodeId.IMU), int(NodeId.POSE_SENSOR))
-#: log messages queued beyond this: the loop waits for its log sink after the cycle's torques
+#: log records (messages, a cycle's packed rows) queued beyond this: the loop waits for its
+#: log sink after the cycle's torques
 MAX_LOG_BACKLOG = 20000
 #: ... for up to this long [s], even at the cost of the next deadlines
 BACKLOG_WAIT_S = 0.005

@@ -82,8 +82,9 @@ CHUNK_BYTES = 1 << 20
 COMPRESSION = CompressionType.LZ4
 #: The MCAP header's library field.
 LIBRARY = f"wmr-hil {LIBRARY_IDENTIFIER}"
-#: Size of the ring buffer from the writer to its sink [bytes]: about 4 s of a controller's
-#: 1 kHz stream if the sink falls behind (past that, records wait in the writer's memory).
+#: Size of the ring buffer from the writer to its sink [bytes]: several seconds of a
+#: controller's 1 kHz stream if the sink falls behind (past that, records wait in the
+#: writer's memory).
 RING_BYTES = 1 << 22
 #: Serialised records are copied into the ring once this many are waiting [bytes] ...
 PUT_BYTES = 1 << 12
@@ -481,7 +482,8 @@ class LogWriter:
 
     @property
     def backlog(self) -> int:
-        """Messages written but not yet handed to the sink."""
+        """Records written but not yet handed to the sink: messages, and each call's packed
+        rows (:meth:`write_rows`) as one."""
         return len(self._pending) + self._unsent
 
     @property
