@@ -8,7 +8,8 @@ interpolating the truth, for asynchronous drives such as ODrives); heading error
 that of the EKF's estimate (``/estimator/state``), and the estimator has no truth to be
 checked against (``tracking.pose`` says which). Figures after ``window_start_s`` are the
 steady state. Timing comes from ``/control/cycle``, the host's busy and stolen CPU time over
-the loop from ``run.json`` (``controller_stats.host_cpu``); the estimator is the EKF
+the loop and the loop's waits for its log sink from ``run.json`` (``controller_stats``:
+``host_cpu``, ``log_sink_waits``, ``log_sink_wait_s``); the estimator is the EKF
 posterior (``/estimator/state``) against the truth, and its gate from
 ``/estimator/innovation``. Faults are the WARNING-or-worse events of both ``/events``
 channels and the rejected frames of both ``/bus/rejections`` channels.
@@ -511,7 +512,6 @@ def summarize_run(folder: str | Path | RunLogs,
         "rejected": sum(int(sensor["rejected"]) for sensor in sensors.values()),
         "sensors": sensors,
     }
-    stats = run.run_json.get("controller_stats", {})
     events = fault_events(run)
     faults = {
         "exit_reason": stats.get("exit_reason"),
