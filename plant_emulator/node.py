@@ -336,6 +336,9 @@ class PlantNode:
             if self.started and not self.lockstep:
                 prepare_at = self._next_sync(now) - self.prepare_s
                 if now >= prepare_at:  # the expected SYNC's poll window
+                    # its answer first, if the last pass ended just short of the prepare
+                    # point: else the SYNC would wait for the integration
+                    self._catch_up(now)
                     poll_until = prepare_at + self.prepare_s + self.sync_poll_s
                 else:
                     timeout = min(timeout, prepare_at - now)

@@ -7,6 +7,7 @@ import os
 import signal
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import pytest
@@ -19,6 +20,7 @@ from drivers.protocol import ErrorBits, NmtCommand, NodeState
 from drivers.robot import RobotDescription, load_robot
 from logs.reader import read_messages
 from logs.writer import LogWriter
+from plant_emulator import node as plant_node
 from plant_emulator.dynamics import COORDINATE_NAMES
 from plant_emulator.node import PlantNode
 from plant_emulator.plant import Plant, Sample
@@ -360,6 +362,52 @@ def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
         answer = drain(controller)
         assert [decoder.decode(m)[1]["seq"] for m in answer[:3]] == [7, 7, 7]
         assert [m.data for m in answer[3:]] == [fix.data]
+
+
+def test_the_answer_is_made_before_the_node_polls_for_its_sync(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Torques that come just short of the prepare point, handled past it: the next pass
+    makes the answer before it polls, so the SYNC waits only for the send calls."""
+    clock = {"now": 0.0, "after": 0.0}
+
+    def perf_counter() -> float:  # the node's clock: one reading at "now", then "after"
+        now, clock["now"] = clock["now"], clock["after"]
+        return now
+
+    monkeypatch.setattr(plant_node, "time", SimpleNamespace(
+        perf_counter=perf_counter, time=time.time, time_ns=time.time_ns))
+    ready_at_poll = []
+
+    with can.Bus(interface="virtual", channel="plant-prepare") as bus, \
+            can.Bus(interface="virtual", channel="plant-prepare") as controller, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        node = PlantNode(make_plant(), NodeBus(bus, "plant"), log, period_s=PERIOD_S,
+                         lockstep=False)
+        node.on_sync(0, 0.0)
+        drain(controller)
+        node.next_heartbeat = math.inf
+        prepare_at = PERIOD_S - node.prepare_s
+        torques = [protocol.make_message(name, {"torque": 0.0, "seq": 0, "flags": 1})
+                   for name in ("TORQUE_L", "TORQUE_R")]
+        batches = [torques, [protocol.make_message("SYNC", {"seq": 1})]]
+
+        def recv_all(timeout: float | None) -> list[can.Message]:
+            if len(batches) == 2:  # the torques: read 10 µs short, handled 10 µs past it
+                clock.update(now=prepare_at - 10e-6, after=prepare_at + 10e-6)
+            else:  # the poll for SYNC 1
+                ready_at_poll.append(node._prepared is not None and node._prepared[0] == 1)
+            return batches.pop(0) if batches else []
+
+        def check_stop() -> None:
+            if not batches:
+                raise KeyboardInterrupt
+
+        monkeypatch.setattr(node.bus, "recv_all", recv_all)
+        with pytest.raises(KeyboardInterrupt):
+            node.serve(check_stop=check_stop)
+        answer = drain(controller)
+    assert ready_at_poll == [True]
+    assert [protocol.FrameDecoder().decode(m)[1]["seq"] for m in answer] == [1, 1, 1]
 
 
 @pytest.mark.usefixtures("keep_signal_handlers")
