@@ -113,10 +113,12 @@ class NodeStateMachine:
         else:
             self._transient |= bit
 
-    def report(self) -> tuple[int, int, int]:
-        """Return (node id, state, error bits) and clear the non-latched bits (read-to-clear)."""
+    def report(self, *, clear: bool = True) -> tuple[int, int, int]:
+        """Return (node id, state, error bits); clear the non-latched bits (read-to-clear)
+        unless ``clear`` is false (a look that is not a report: the log's)."""
         bits = self._latched | self._transient
-        self._transient = ErrorBits(0)
+        if clear:
+            self._transient = ErrorBits(0)
         return int(self.node), int(self.state), int(bits)
 
     def _enter(self, state: NodeState, why: str, level: str = "INFO") -> None:

@@ -301,7 +301,7 @@ class PlantNode:
     def _log_events(self, log_ns: int, seq: int) -> None:
         for level, name, text in self.plant.pop_events():
             self.log.event(log_ns, level, name, text)
-        states = self.plant.node_states()
+        states = self.plant.node_states(clear=False)  # the heartbeats report and clear them
         if states != self._last_states:
             for node, state, error in states:
                 self.log.write(self._ch_drives, log_ns, {

@@ -213,9 +213,10 @@ class Plant:
         fields["tau2"] = self._drives[1].torque_Nm
         return fields
 
-    def node_states(self) -> list[tuple[int, int, int]]:
-        """Return (node id, NodeState, ErrorBits) of nodes 2..5; clears non-latched bits."""
-        return [node.report() for node in self._nodes]
+    def node_states(self, *, clear: bool = True) -> list[tuple[int, int, int]]:
+        """Return (node id, NodeState, ErrorBits) of nodes 2..5, as their heartbeats report
+        them: the non-latched bits are cleared unless ``clear`` is false."""
+        return [node.report(clear=clear) for node in self._nodes]
 
     def pop_events(self) -> list[tuple[str, str, str]]:
         """Return the (level, name, text) events since the last call, oldest first."""

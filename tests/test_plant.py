@@ -16,7 +16,7 @@ from drivers import protocol
 from drivers.bus import NodeBus
 from drivers.cli import StopRequest
 from drivers.errors import ConfigError
-from drivers.protocol import ErrorBits, NmtCommand, NodeState
+from drivers.protocol import ErrorBits, NmtCommand, NodeId, NodeState
 from drivers.robot import RobotDescription, load_robot
 from logs.reader import read_messages
 from logs.writer import LogWriter
@@ -362,6 +362,32 @@ def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
         answer = drain(controller)
         assert [decoder.decode(m)[1]["seq"] for m in answer[:3]] == [7, 7, 7]
         assert [m.data for m in answer[3:]] == [fix.data]
+
+
+def test_a_heartbeat_reports_the_error_bits_since_the_last_heartbeat(tmp_path: Path) -> None:
+    """A stale torque command at cycle 5: the heartbeat of cycle 100 carries STALE_COMMAND,
+    although every cycle logged the states in between; the one of cycle 200 does not."""
+    decoder = protocol.FrameDecoder()
+    reported = {}
+    with can.Bus(interface="virtual", channel="plant-bits") as bus, \
+            can.Bus(interface="virtual", channel="plant-bits") as controller, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        node = PlantNode(make_plant(), NodeBus(bus, "plant"), log, period_s=PERIOD_S,
+                         lockstep=True)
+        for seq in range(201):
+            node.on_sync(seq)
+            if seq % 100 == 0:
+                reported[seq] = [decoder.decode(m)[1]["error"] for m in drain(controller)
+                                 if m.arbitration_id == protocol.HEARTBEAT_BASE_ID + NodeId.DRIVE_LEFT]
+            node.handle(protocol.make_message("TORQUE_L", {
+                "torque": 0.0, "seq": seq - 2 if seq == 5 else seq, "flags": 1}))
+            node.handle(protocol.make_message("TORQUE_R", {"torque": 0.0, "seq": seq,
+                                                           "flags": 1}))
+            while controller.recv(0.0) is not None:
+                pass
+    assert reported[0] == [0]
+    assert reported[100] == [ErrorBits.STALE_COMMAND]
+    assert reported[200] == [0]
 
 
 def test_the_answer_is_made_before_the_node_polls_for_its_sync(
