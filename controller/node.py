@@ -34,6 +34,7 @@ deadline; the missed slots are skipped and counted in ``skipped``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import math
 import time
@@ -444,24 +445,22 @@ class ControllerNode:
         hb_every = max(1, round(HEARTBEAT_S / self.period_s))
         next_heartbeat = 0
         ref, sync = self._ahead(0)
+        receive_now = functools.partial(self._receive, 0.0)
         while k < self.cycles:
             self.seq = k
             self.drives.begin_cycle(k)
             if not self.lockstep:
-                # before the sleep, not after the SYNC: the echoes of the last torque frames
-                # (and the previous cycle's late frames, counted stale) are read off the
-                # SYNC-to-torque path
+                # before the sleep and after it, not after the SYNC: the echoes of the last
+                # torque frames, the previous cycle's late frames (counted stale) and the
+                # plant's frames sent after the torques (pose fixes, heartbeats) are read off
+                # the SYNC-to-torque path
                 self._receive(0.0)
             deadline = self.clock.deadline(k)
-            wake = time.perf_counter() if self.lockstep else self.clock.wait_until(deadline)
+            wake = (time.perf_counter() if self.lockstep
+                    else self.clock.wait_until(deadline, receive_now))
             t_sync = time.perf_counter()
             if sync is not None:
                 self.bus.send(sync)
-                if k >= next_heartbeat:
-                    self.bus.send(protocol.make_message("HEARTBEAT_CONTROLLER", {
-                        "state": int(NodeState.ARMED if self.armed else NodeState.DISARMED),
-                        "error": 0, "counter": (k // hb_every) & 0xFF}))
-                    next_heartbeat = k - k % hb_every + hb_every
             if self.stats.first_sync_wall is None:
                 self.stats.first_sync_wall = time.time()
             if self.synchronous:
@@ -482,6 +481,11 @@ class ControllerNode:
             cmd = self._command(law_wheels, law_angles, est, ref)
             sent = self.drives.command(cmd.tau1, cmd.tau2)
             t_done = time.perf_counter()
+            if sync is not None and k >= next_heartbeat:  # after the torques, off their path
+                self.bus.send(protocol.make_message("HEARTBEAT_CONTROLLER", {
+                    "state": int(NodeState.ARMED if self.armed else NodeState.DISARMED),
+                    "error": 0, "counter": (k // hb_every) & 0xFF}))
+                next_heartbeat = k - k % hb_every + hb_every
             if self.fixes or self.estimator.catching_up:
                 # delayed pose fixes: absorbed after the torques are out, the re-propagation
                 # spread over the next cycles in real time (lock-step: all of it now)

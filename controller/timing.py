@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 #: default spin window before each deadline [s]
@@ -40,11 +41,19 @@ class DeadlineClock:
         """Return the deadline of slot ``k`` [perf_counter seconds]."""
         return self.t0 + k * self.period_s
 
-    def wait_until(self, deadline: float) -> float:
-        """Sleep, then spin, until ``deadline``; return the wake-up time."""
+    def wait_until(self, deadline: float, after_sleep: Callable[[], object] | None = None
+                   ) -> float:
+        """Sleep, then spin, until ``deadline``; return the wake-up time.
+
+        :param after_sleep: called between the sleep and the spin, if there was a sleep and
+            at least half the spin window is left (the controller reads the frames that
+            came during the sleep there)
+        """
         remaining = deadline - time.perf_counter() - self.spin_s
         if remaining > 0.0:
             time.sleep(remaining)
+            if after_sleep is not None and time.perf_counter() < deadline - 0.5 * self.spin_s:
+                after_sleep()
         now = time.perf_counter()
         while now < deadline:
             now = time.perf_counter()

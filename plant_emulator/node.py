@@ -20,7 +20,9 @@ A cycle's pose-fix frames (delayed measurements, whose frames name the cycle the
 sampled in) go out once both of its torque frames are in, off the controller's
 SYNC-to-torque path: sent ahead of the encoder frames they cost the cycles that carried them
 60-140 µs of latency, p50 (docs/timing-notes.md); when no torques come, they follow the next
-SYNC's answer. In lock-step they go ahead of the cycle's frames, so that cycle k consumes them.
+SYNC's answer. The heartbeats (10 Hz) wait for a cycle's torques too, or, when none come,
+:data:`HEARTBEAT_GRACE_S` past due. In lock-step both go ahead of the cycle's frames, so that
+cycle k consumes them.
 
 With ``busy_wait`` (the default scheduling: no ``--rt``) the plant polls between its poll
 windows too, for as long as SYNCs keep coming: on a virtual machine a process that sleeps
@@ -52,6 +54,8 @@ from plant_emulator.plant import Plant
 ACCEPTED_FRAMES = ("NMT", "ESTOP", "SYNC", "TORQUE_L", "TORQUE_R", "HEARTBEAT_CONTROLLER")
 #: heartbeat period of every emulated node [s]
 HEARTBEAT_S = 0.1
+#: real time: heartbeats wait for a cycle's torques at most this long past due [s]
+HEARTBEAT_GRACE_S = 0.02
 #: real time: integrate through the end of the period this long before each expected SYNC,
 #: then poll for it [s]; at most PREPARE_FRACTION of the period
 PREPARE_S = 300e-6
@@ -181,10 +185,10 @@ class PlantNode:
             wheel = 0 if name == "TORQUE_L" else 1
             self.plant.command_torque(wheel, float(values["torque"]),
                                       bool(int(values["flags"]) & 1), int(values["seq"]))
-            if self._held_fixes and int(values["seq"]) == self.last_seq & 0xFFFF:
+            if not self.lockstep and int(values["seq"]) == self.last_seq & 0xFFFF:
                 self._torques_in |= 1 << wheel
-                if self._torques_in == 0b11:  # the controller's cycle is done: release them
-                    self._send_held_fixes()
+                if self._torques_in == 0b11:
+                    self._after_cycle()
         elif name == "NMT":
             self.plant.nmt(int(values["command"]), int(values["node"]))
         elif name == "ESTOP":
@@ -241,6 +245,16 @@ class PlantNode:
             self._send_held_fixes()  # the last cycle's, whose torques did not come
             self._held_fixes, self._torques_in = fixes, 0
         self._log_cycle(seq)
+
+    def _after_cycle(self) -> None:
+        """Real time, once both torques of the last SYNC's cycle are in (the controller's
+        cycle is done): send what is kept off its SYNC-to-torque path, the cycle's pose fixes
+        and the heartbeats if they are due."""
+        self._send_held_fixes()
+        now = time.perf_counter()
+        if now >= self.next_heartbeat:
+            self.send_heartbeats()
+            self.next_heartbeat = now + HEARTBEAT_S
 
     def _send_held_fixes(self) -> None:
         for msg in self._held_fixes:
@@ -327,10 +341,14 @@ class PlantNode:
         while True:
             check_stop()
             now = time.perf_counter()
-            if (not self.lockstep or not self.started) and now >= self.next_heartbeat:
+            # heartbeats before the first SYNC; then in lock-step with the SYNCs, in real
+            # time after a cycle's torques, and here only when none have come for a while
+            late = HEARTBEAT_GRACE_S if self.started else 0.0
+            if (not self.lockstep or not self.started) and now >= self.next_heartbeat + late:
                 self._catch_up(now)
                 self.send_heartbeats()
                 self.next_heartbeat = now + HEARTBEAT_S
+                now = time.perf_counter()
             timeout = STOP_POLL_S if self.lockstep else 0.01
             poll_until = 0.0
             if self.started and not self.lockstep:

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 from mcap.reader import SeekingReader
 
+from drivers import protocol
 from logs.__main__ import main
 from logs.reader import read_messages, validate_log
 from logs.report import FIGURES, true_parameters
@@ -416,6 +417,20 @@ def test_export_candump_is_read_back_by_python_can_and_decodes_with_the_dbc(
             database.decode_message(frame.arbitration_id, bytes(frame.data))
         times = [frame.timestamp for frame in frames]
         assert times == sorted(times)
+
+
+def test_frame_log_keeps_the_order_of_the_wire(run_folder: Path) -> None:
+    """The controller's frames as sent: each SYNC, then the cycle's two torques; its
+    heartbeat, every 100th cycle, after them (off the SYNC-to-torque path)."""
+    names = {f.frame_id: f.name for f in protocol.FRAMES}
+    sent = [names[m["id"]] for _, _, m in read_messages(run_folder / "controller.mcap",
+                                                           ["/can/frames"])
+            if m["direction"] == "tx"]
+    syncs = [i for i, name in enumerate(sent) if name == "SYNC"]
+    heartbeats = [i for i, name in enumerate(sent) if name == "HEARTBEAT_CONTROLLER"]
+    assert len(syncs) == DURATION_S * 1000 and len(heartbeats) == DURATION_S * 10
+    assert all(sent[i + 1:i + 3] == ["TORQUE_L", "TORQUE_R"] for i in syncs)
+    assert all(sent[i - 3:i] == ["SYNC", "TORQUE_L", "TORQUE_R"] for i in heartbeats)
 
 
 def test_export_candump_is_read_by_can_utils(run_folder: Path, tmp_path: Path,

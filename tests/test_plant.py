@@ -310,6 +310,7 @@ def test_real_time_node_follows_the_earliest_sync_and_prepares_the_period_ahead(
             node._prepared = (4, [fix], node._prepared[2])
             node.on_sync(5, next_sync + 2 * PERIOD_S)
             assert [decoder.decode(m)[1]["seq"] for m in drain(controller)] == [5, 5, 5]
+            node.next_heartbeat = math.inf  # (the heartbeats' own test is below)
             for name, seq in (("TORQUE_L", 4), ("TORQUE_L", 5)):  # a stale one, then left
                 node.handle(protocol.make_message(name, {"torque": 0.0, "seq": seq,
                                                          "flags": 0}))
@@ -362,6 +363,71 @@ def test_real_time_node_keeps_to_the_schedule_while_the_controller_skips_slots(
         answer = drain(controller)
         assert [decoder.decode(m)[1]["seq"] for m in answer[:3]] == [7, 7, 7]
         assert [m.data for m in answer[3:]] == [fix.data]
+
+
+def test_real_time_heartbeats_wait_for_the_cycles_torques(tmp_path: Path) -> None:
+    """Due heartbeats go out once both torques of the cycle are in, not with the answer."""
+    decoder = protocol.FrameDecoder()
+
+    def names(frames: list[can.Message]) -> list[str]:
+        return [decoder.decode(m)[0].name for m in frames]
+
+    def torques(seq: int) -> list[can.Message]:
+        return [protocol.make_message(name, {"torque": 0.0, "seq": seq, "flags": 1})
+                for name in ("TORQUE_L", "TORQUE_R")]
+
+    with can.Bus(interface="virtual", channel="plant-hb") as bus, \
+            can.Bus(interface="virtual", channel="plant-hb") as controller, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        node = PlantNode(make_plant(), NodeBus(bus, "plant"), log, period_s=PERIOD_S,
+                         lockstep=False)
+        base = time.perf_counter()
+        node.on_sync(0, base)
+        drain(controller)
+        node.next_heartbeat = 0.0  # due
+        node.on_sync(1, base + PERIOD_S)
+        assert names(drain(controller)) == ["IMU", "ENCODER_L", "ENCODER_R"]
+        left, right = torques(1)
+        node.handle(left)
+        assert drain(controller) == []
+        node.handle(right)
+        assert names(drain(controller)) == [f"HEARTBEAT_{n.name}" for n in NodeId
+                                            if n != NodeId.CONTROLLER]
+        assert node.next_heartbeat > base + 0.09
+        node.on_sync(2, base + 2 * PERIOD_S)  # not due: the next cycle sends only its answer
+        for msg in torques(2):
+            node.handle(msg)
+        assert names(drain(controller)) == ["IMU", "ENCODER_L", "ENCODER_R"]
+
+
+def test_real_time_heartbeats_go_out_when_no_torques_come(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No torques after a SYNC: the heartbeats go out HEARTBEAT_GRACE_S past due."""
+    clock = [0.0]
+    monkeypatch.setattr(plant_node, "time", SimpleNamespace(
+        perf_counter=lambda: clock[0], time=time.time, time_ns=time.time_ns))
+    sent_at = []
+    with can.Bus(interface="virtual", channel="plant-hb-late") as bus, \
+            LogWriter(tmp_path / "plant.mcap") as log:
+        node = PlantNode(make_plant(), NodeBus(bus, "plant"), log, period_s=PERIOD_S,
+                         lockstep=False)
+        node.on_sync(0, 0.0)
+        node.next_heartbeat = 0.05
+        monkeypatch.setattr(node, "send_heartbeats", lambda: sent_at.append(clock[0]))
+
+        def recv_all(timeout: float | None) -> list[can.Message]:
+            clock[0] += 1e-3  # a millisecond per pass, nothing received
+            return []
+
+        def check_stop() -> None:
+            if clock[0] > 0.1:
+                raise KeyboardInterrupt
+
+        monkeypatch.setattr(node.bus, "recv_all", recv_all)
+        with pytest.raises(KeyboardInterrupt):
+            node.serve(check_stop=check_stop)
+    assert len(sent_at) == 1
+    assert 0.05 + plant_node.HEARTBEAT_GRACE_S <= sent_at[0] < 0.05 + plant_node.HEARTBEAT_GRACE_S + 2e-3
 
 
 def test_a_heartbeat_reports_the_error_bits_since_the_last_heartbeat(tmp_path: Path) -> None:
