@@ -426,14 +426,15 @@ def test_real_time_heartbeats_go_out_when_no_torques_come(
         monkeypatch.setattr(node.bus, "recv_all", recv_all)
         with pytest.raises(KeyboardInterrupt):
             node.serve(check_stop=check_stop)
-    assert len(sent_at) == 1
-    assert 0.05 + plant_node.HEARTBEAT_GRACE_S <= sent_at[0] < 0.05 + plant_node.HEARTBEAT_GRACE_S + 2e-3
+    due = 0.05 + plant_node.HEARTBEAT_GRACE_S
+    assert len(sent_at) == 1 and due <= sent_at[0] < due + 2e-3
 
 
 def test_a_heartbeat_reports_the_error_bits_since_the_last_heartbeat(tmp_path: Path) -> None:
     """A stale torque command at cycle 5: the heartbeat of cycle 100 carries STALE_COMMAND,
     although every cycle logged the states in between; the one of cycle 200 does not."""
     decoder = protocol.FrameDecoder()
+    left_heartbeat = protocol.HEARTBEAT_BASE_ID + NodeId.DRIVE_LEFT
     reported = {}
     with can.Bus(interface="virtual", channel="plant-bits") as bus, \
             can.Bus(interface="virtual", channel="plant-bits") as controller, \
@@ -444,7 +445,7 @@ def test_a_heartbeat_reports_the_error_bits_since_the_last_heartbeat(tmp_path: P
             node.on_sync(seq)
             if seq % 100 == 0:
                 reported[seq] = [decoder.decode(m)[1]["error"] for m in drain(controller)
-                                 if m.arbitration_id == protocol.HEARTBEAT_BASE_ID + NodeId.DRIVE_LEFT]
+                                 if m.arbitration_id == left_heartbeat]
             node.handle(protocol.make_message("TORQUE_L", {
                 "torque": 0.0, "seq": seq - 2 if seq == 5 else seq, "flags": 1}))
             node.handle(protocol.make_message("TORQUE_R", {"torque": 0.0, "seq": seq,
