@@ -72,8 +72,8 @@ MAX_LOG_BACKLOG = 20000
 BACKLOG_WAIT_S = 0.005
 #: a drive fault's message names the loop's worst deadline miss in this long before it [s]
 RECENT_MISS_S = 1.0
-#: heartbeat period of the controller node [s]
-HEARTBEAT_S = 0.1
+#: heartbeat period of the controller node [s] (the DBC's cycle time)
+HEARTBEAT_S = protocol.HEARTBEAT_PERIOD_MS * 1e-3
 #: time a real-time cycle gives to re-propagating delayed pose fixes after its torques [s]
 #: (a fix 30 ms old replays 30 cycles, ~0.2-0.5 ms: alone it made the cycle overrun)
 FIX_BUDGET_S = 50e-6

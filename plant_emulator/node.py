@@ -52,8 +52,8 @@ from plant_emulator.plant import Plant
 
 #: frames the plant consumes (kernel filters on SocketCAN)
 ACCEPTED_FRAMES = ("NMT", "ESTOP", "SYNC", "TORQUE_L", "TORQUE_R", "HEARTBEAT_CONTROLLER")
-#: heartbeat period of every emulated node [s]
-HEARTBEAT_S = 0.1
+#: heartbeat period of every emulated node [s] (the DBC's cycle time)
+HEARTBEAT_S = protocol.HEARTBEAT_PERIOD_MS * 1e-3
 #: real time: heartbeats wait for a cycle's torques at most this long past due [s]
 HEARTBEAT_GRACE_S = 0.02
 #: real time: integrate through the end of the period this long before each expected SYNC,
