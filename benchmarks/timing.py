@@ -13,13 +13,14 @@ log sinks, and the share of the host's CPU time a hypervisor stole during the fl
 during the run (``/proc/stat``'s steal: the noise the VM adds), and how fast the host ran
 Python before the floors and after the run (:func:`benchmarks.common.python_speed_us`: a
 hypervisor can slow a virtual CPU for seconds without counting it as stolen; compare rows
-at like speeds). The markdown table goes to
-stdout and to ``docs/benchmarks/timing.md`` (``timing-rt.md``, ``timing-rt-idle-poll.md``).
-Other arguments go to ``wmr-hil run``; with ``--rt`` (and ``--idle-poll``) the floor takes
-the same real-time policy.
+at like speeds). Each 1 kHz run is then held against the targets (:data:`TARGETS`), in a
+second table. The markdown goes to stdout and to ``docs/benchmarks/timing.md``
+(``timing-rt.md``, ``timing-rt-idle-poll.md``). ``--repeat N`` measures each rate N times,
+floors included. Other arguments go to ``wmr-hil run``; with ``--rt`` (and ``--idle-poll``)
+the floor takes the same real-time policy.
 
     python -m benchmarks.timing --duration 60
-    python -m benchmarks.timing --duration 20 --rates 1000 --rt
+    python -m benchmarks.timing --duration 60 --rates 1000 --rt --idle-poll --repeat 3
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -55,8 +57,23 @@ watchdog_s = 1.0
 """
 
 
+#: the rate the targets are set at [Hz]
+TARGET_RATE_HZ = 1000.0
+#: the targets at :data:`TARGET_RATE_HZ` on this 2-core machine over udp_multicast (issue
+#: "Foundation", item 8; the logging one is issue "Logs", item 2: 5 % of the period at p99)
+TARGETS = {
+    "latency_p99_us": 500.0,      # SYNC→torque p99 below [µs]
+    "miss_share": 0.001,          # share of the slots missed below
+    "lateness_ratio": 1.5,        # the rig's lateness p99 at most this × the bare loop's
+    "logging_share": 0.05,        # the loop's logging p99 at most this share of the period
+    "rss_mib": 200.0,             # each process's peak resident set below [MiB]
+    "first_sync_s": 3.0,          # launch to the first SYNC below [s]
+}
+
+
 def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]:
     """Measure the floors and one real-time run at ``rate`` Hz; return the figures."""
+    utc = time.strftime("%H:%M", time.gmtime())
     speed_before = python_speed_us()
     floor, chain = (json.loads(subprocess.run(
         [sys.executable, "-m", module, "--rate", str(rate), "--duration", str(duration),
@@ -73,15 +90,15 @@ def bench_rate(rate: float, duration: float, extra: list[str]) -> dict[str, Any]
     speed = {"before": speed_before, "after": python_speed_us()}
     if result.returncode != 0:  # a row of its own: the other rates are still measured
         errors = [line for line in result.stderr.splitlines() if "error" in line]
-        return {"rate": rate, "floor": floor, "chain": chain, "duration": duration,
-                "folder": str(out), "python_speed_us": speed,
+        return {"rate": rate, "utc": utc, "floor": floor, "chain": chain,
+                "duration": duration, "folder": str(out), "python_speed_us": speed,
                 "failed": (errors or result.stderr.strip().splitlines() or ["?"])[-1]}
     summary = summarize_run(out)
     run = json.loads((out / "run.json").read_text())
     timing = summary["timing"]
     cycles = max(1, timing["cycles"] + timing["skipped_slots"])
     return {
-        "rate": rate, "floor": floor, "chain": chain, "timing": timing,
+        "rate": rate, "utc": utc, "floor": floor, "chain": chain, "timing": timing,
         "tracking": summary["tracking"],
         "miss_share": timing["skipped_slots"] / cycles,
         "controller": run["controller_stats"]["process"],
@@ -102,6 +119,75 @@ def _percent(share: float | None) -> str:
 def _speed(speed: dict[str, list[float]]) -> str:
     """The slowest CPU's :func:`~benchmarks.common.python_speed_us` before and after."""
     return f"{max(speed['before']):.0f} / {max(speed['after']):.0f}"
+
+
+def lateness_ratio(row: dict[str, Any]) -> float:
+    """The rig's lateness p99 over the bare loop's; a floor under 1 µs counts as 1 µs (the
+    ratio would say nothing)."""
+    return float(row["timing"]["lateness_p99_us"]) / max(row["floor"]["lateness_p99_us"], 1.0)
+
+
+def verdicts(row: dict[str, Any]) -> dict[str, bool]:
+    """Whether the run of ``row`` meets each of :data:`TARGETS` (same keys)."""
+    period_us = 1e6 / row["rate"]
+    rss = max(row["controller"]["peak_rss_mib"], row["plant"]["peak_rss_mib"])
+    return {
+        "latency_p99_us": row["timing"]["latency_p99_us"] < TARGETS["latency_p99_us"],
+        "miss_share": row["miss_share"] < TARGETS["miss_share"],
+        "lateness_ratio": lateness_ratio(row) <= TARGETS["lateness_ratio"],
+        "logging_share": row["log_cost"]["p99_us"] <= TARGETS["logging_share"] * period_us,
+        "rss_mib": rss < TARGETS["rss_mib"],
+        "first_sync_s": row["first_sync_s"] < TARGETS["first_sync_s"],
+    }
+
+
+def _bold(text: str, met: bool) -> str:
+    return f"**{text}**" if met else text
+
+
+def format_targets(rows: list[dict[str, Any]]) -> str:
+    """Return the markdown table of the runs at :data:`TARGET_RATE_HZ` against
+    :data:`TARGETS` (a figure in bold meets its target) and how many met them all; empty
+    if no run was at that rate."""
+    runs = [r for r in rows if r["rate"] == TARGET_RATE_HZ]
+    if not runs:
+        return ""
+    period_us = 1e6 / TARGET_RATE_HZ
+    head = ("| UTC | Python speed [µs] | SYNC→torque p50 / p99 [µs] (exchange floor) | misses | "
+            "lateness p99 rig / floor [µs] | loop's logging p99 [µs] | RSS [MiB] | "
+            "1st SYNC [s] | targets met |")
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    every = 0
+    for r in runs:
+        if "failed" in r:
+            lines.append(f"| {r['utc']} | {_speed(r['python_speed_us'])} | run failed: "
+                         f"{r['failed']} |" + " |" * (head.count("|") - 5)
+                         + f" 0 of {len(TARGETS)} |")
+            continue
+        t, ch, met = r["timing"], r["chain"], verdicts(r)
+        every += all(met.values())
+        p99 = _bold(f"{t['latency_p99_us']:.0f}", met["latency_p99_us"])
+        misses = _bold(f"{100 * r['miss_share']:.3f} %", met["miss_share"])
+        ratio = _bold(f"{lateness_ratio(r):.2f}×", met["lateness_ratio"])
+        logging = _bold(f"{r['log_cost']['p99_us']:.0f}", met["logging_share"])
+        rss = _bold(f"{r['controller']['peak_rss_mib']:.0f} / "
+                    f"{r['plant']['peak_rss_mib']:.0f}", met["rss_mib"])
+        first = _bold(f"{r['first_sync_s']:.2f}", met["first_sync_s"])
+        lines.append(
+            f"| {r['utc']} | {_speed(r['python_speed_us'])} | {t['latency_p50_us']:.0f} / "
+            f"{p99} ({ch['latency_p50_us']:.0f} / {ch['latency_p99_us']:.0f}) | {misses} | "
+            f"{t['lateness_p99_us']:.0f} / {r['floor']['lateness_p99_us']:.0f}: {ratio} | "
+            f"{logging} | {rss} | {first} | {sum(met.values())} of {len(met)} |")
+    rule = (f"Against the targets at {TARGET_RATE_HZ:.0f} Hz: SYNC→torque p99 below "
+            f"{TARGETS['latency_p99_us']:.0f} µs, deadline misses below "
+            f"{100 * TARGETS['miss_share']:g} %, lateness p99 within "
+            f"{TARGETS['lateness_ratio']:g}× of the bare loop's, the loop's logging at most "
+            f"{100 * TARGETS['logging_share']:g} % of the period at p99 "
+            f"({TARGETS['logging_share'] * period_us:.0f} µs), each process below "
+            f"{TARGETS['rss_mib']:.0f} MiB resident, the first SYNC within "
+            f"{TARGETS['first_sync_s']:g} s of launch. A figure in bold meets its target.")
+    return (f"{rule}\n\n" + "\n".join(lines)
+            + f"\n\nEvery target met in {every} of {len(runs)} run{'s' * (len(runs) != 1)}.")
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
@@ -128,13 +214,12 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         dur = float(r["duration"])
         lc, lu = r["log_cost"], r["log_cpu"]
         sc, sp = r["sinks"]
-        # a floor p99 under 1 µs counts as 1 µs (the ratio would say nothing)
-        ratio = t["lateness_p99_us"] / max(f["lateness_p99_us"], 1.0)
         lines.append(
             f"| {r['rate']:.0f} Hz | {f['lateness_p50_us']:.0f} / {f['lateness_p99_us']:.0f} / "
             f"{f['lateness_p999_us']:.0f} / {f['lateness_max_us']:.0f} | "
             f"{t['lateness_p50_us']:.0f} / {t['lateness_p99_us']:.0f} / "
-            f"{t['lateness_p999_us']:.0f} / {t['lateness_max_us']:.0f} | {ratio:.2f} | "
+            f"{t['lateness_p999_us']:.0f} / {t['lateness_max_us']:.0f} | "
+            f"{lateness_ratio(r):.2f} | "
             f"{100 * float(r['miss_share']):.3f} % / {100 * f['miss_share']:.3f} % | "
             f"{t['latency_p50_us']:.0f} / {t['latency_p99_us']:.0f} "
             f"({ch['latency_p50_us']:.0f} / {ch['latency_p99_us']:.0f}) | "
@@ -156,18 +241,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds per run (60)")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0, 2000.0])
+    parser.add_argument("--repeat", type=int, default=1, metavar="N",
+                        help="measure each rate N times, floors included (1)")
     parser.add_argument("--write", action="store_true",
                         help=f"also write {DOCS}/timing[-rt[-idle-poll]].md")
     args, extra = parser.parse_known_args()
     measured = provenance()
-    rows = [bench_rate(rate, args.duration, extra) for rate in args.rates]
+    if args.repeat < 1:
+        parser.error("--repeat must be 1 or more")
+    rows = [bench_rate(rate, args.duration, extra)
+            for rate in args.rates for _ in range(args.repeat)]
     table = format_table(rows)
+    verdict = format_targets(rows)
     text = (f"Real-time timing, {args.duration:.0f} s per rate, host-local udp_multicast, "
             "watchdogs widened to 1 s so that host stalls are measured, not fatal, "
             f"{platform.machine()} {platform.python_implementation()} "
             f"{platform.python_version()}, {measured}, "
             f"`{shlex.join(['python', '-m', 'benchmarks.timing', *sys.argv[1:]])}`.\n\n"
-            f"{table}\n")
+            f"{table}\n" + (f"\n{verdict}\n" if verdict else ""))
     name = "-".join(["timing", *(flag[2:] for flag in POLICY_FLAGS if flag in extra)])
     publish(text, DOCS / f"{name}.md", args.write)
 
