@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import shlex
 import subprocess
@@ -63,11 +64,11 @@ TARGET_RATE_HZ = 1000.0
 #: "Foundation", item 8; the logging one is issue "Logs", item 2: 5 % of the period at p99)
 TARGETS = {
     "latency_p99_us": 500.0,      # SYNC→torque p99 below [µs]
-    "miss_share": 0.001,          # share of the slots missed below
+    "miss_share": 0.001,          # share of the slots missed (skipped) below
     "lateness_ratio": 1.5,        # the rig's lateness p99 at most this × the bare loop's
     "logging_share": 0.05,        # the loop's logging p99 at most this share of the period
     "rss_mib": 200.0,             # each process's peak resident set below [MiB]
-    "first_sync_s": 3.0,          # launch to the first SYNC below [s]
+    "first_sync_s": 3.0,          # launch to the first SYNC at most [s]
 }
 
 
@@ -122,27 +123,47 @@ def _speed(speed: dict[str, list[float]]) -> str:
 
 
 def lateness_ratio(row: dict[str, Any]) -> float:
-    """The rig's lateness p99 over the bare loop's; a floor under 1 µs counts as 1 µs (the
-    ratio would say nothing)."""
-    return float(row["timing"]["lateness_p99_us"]) / max(row["floor"]["lateness_p99_us"], 1.0)
+    """The rig's lateness p99 over the bare loop's (NaN if either is missing); a floor under
+    1 µs counts as 1 µs (the ratio would say nothing)."""
+    rig, floor = row["timing"]["lateness_p99_us"], row["floor"]["lateness_p99_us"]
+    if rig is None or floor is None:
+        return math.nan
+    return float(rig) / max(float(floor), 1.0)
+
+
+def _within(value: float | None, limit: float, *, inclusive: bool = False) -> bool:
+    """Whether ``value`` is below ``limit`` (at most ``limit`` if ``inclusive``); a missing
+    figure (None, NaN) meets no target."""
+    if value is None or math.isnan(value):
+        return False
+    return value <= limit if inclusive else value < limit
 
 
 def verdicts(row: dict[str, Any]) -> dict[str, bool]:
-    """Whether the run of ``row`` meets each of :data:`TARGETS` (same keys)."""
+    """Whether the run of ``row`` meets each of :data:`TARGETS` (same keys), as they are
+    worded: p99 and misses below, the lateness within, the logging at most, each process's
+    RSS below, the first SYNC within."""
     period_us = 1e6 / row["rate"]
-    rss = max(row["controller"]["peak_rss_mib"], row["plant"]["peak_rss_mib"])
+    rss = [row[name]["peak_rss_mib"] for name in ("controller", "plant")]
     return {
-        "latency_p99_us": row["timing"]["latency_p99_us"] < TARGETS["latency_p99_us"],
-        "miss_share": row["miss_share"] < TARGETS["miss_share"],
-        "lateness_ratio": lateness_ratio(row) <= TARGETS["lateness_ratio"],
-        "logging_share": row["log_cost"]["p99_us"] <= TARGETS["logging_share"] * period_us,
-        "rss_mib": rss < TARGETS["rss_mib"],
-        "first_sync_s": row["first_sync_s"] < TARGETS["first_sync_s"],
+        "latency_p99_us": _within(row["timing"]["latency_p99_us"], TARGETS["latency_p99_us"]),
+        "miss_share": _within(row["miss_share"], TARGETS["miss_share"]),
+        "lateness_ratio": _within(lateness_ratio(row), TARGETS["lateness_ratio"],
+                                  inclusive=True),
+        "logging_share": _within(row["log_cost"]["p99_us"],
+                                 TARGETS["logging_share"] * period_us, inclusive=True),
+        "rss_mib": all(_within(value, TARGETS["rss_mib"]) for value in rss),
+        "first_sync_s": _within(row["first_sync_s"], TARGETS["first_sync_s"], inclusive=True),
     }
 
 
 def _bold(text: str, met: bool) -> str:
     return f"**{text}**" if met else text
+
+
+def _figure(value: float | None, spec: str) -> str:
+    """``value`` formatted with ``spec``; "n/a" when missing."""
+    return "n/a" if value is None else format(value, spec)
 
 
 def format_targets(rows: list[dict[str, Any]]) -> str:
@@ -166,20 +187,22 @@ def format_targets(rows: list[dict[str, Any]]) -> str:
             continue
         t, ch, met = r["timing"], r["chain"], verdicts(r)
         every += all(met.values())
-        p99 = _bold(f"{t['latency_p99_us']:.0f}", met["latency_p99_us"])
+        p99 = _bold(_figure(t["latency_p99_us"], ".0f"), met["latency_p99_us"])
         misses = _bold(f"{100 * r['miss_share']:.3f} %", met["miss_share"])
         ratio = _bold(f"{lateness_ratio(r):.2f}×", met["lateness_ratio"])
-        logging = _bold(f"{r['log_cost']['p99_us']:.0f}", met["logging_share"])
-        rss = _bold(f"{r['controller']['peak_rss_mib']:.0f} / "
-                    f"{r['plant']['peak_rss_mib']:.0f}", met["rss_mib"])
-        first = _bold(f"{r['first_sync_s']:.2f}", met["first_sync_s"])
+        logging = _bold(_figure(r["log_cost"]["p99_us"], ".0f"), met["logging_share"])
+        rss = _bold(f"{_figure(r['controller']['peak_rss_mib'], '.0f')} / "
+                    f"{_figure(r['plant']['peak_rss_mib'], '.0f')}", met["rss_mib"])
+        first = _bold(_figure(r["first_sync_s"], ".2f"), met["first_sync_s"])
         lines.append(
-            f"| {r['utc']} | {_speed(r['python_speed_us'])} | {t['latency_p50_us']:.0f} / "
-            f"{p99} ({ch['latency_p50_us']:.0f} / {ch['latency_p99_us']:.0f}) | {misses} | "
-            f"{t['lateness_p99_us']:.0f} / {r['floor']['lateness_p99_us']:.0f}: {ratio} | "
+            f"| {r['utc']} | {_speed(r['python_speed_us'])} | "
+            f"{_figure(t['latency_p50_us'], '.0f')} / {p99} ({ch['latency_p50_us']:.0f} / "
+            f"{ch['latency_p99_us']:.0f}) | {misses} | "
+            f"{_figure(t['lateness_p99_us'], '.0f')} / "
+            f"{_figure(r['floor']['lateness_p99_us'], '.0f')}: {ratio} | "
             f"{logging} | {rss} | {first} | {sum(met.values())} of {len(met)} |")
     rule = (f"Against the targets at {TARGET_RATE_HZ:.0f} Hz: SYNC→torque p99 below "
-            f"{TARGETS['latency_p99_us']:.0f} µs, deadline misses below "
+            f"{TARGETS['latency_p99_us']:.0f} µs, deadline misses (slots skipped) below "
             f"{100 * TARGETS['miss_share']:g} %, lateness p99 within "
             f"{TARGETS['lateness_ratio']:g}× of the bare loop's, the loop's logging at most "
             f"{100 * TARGETS['logging_share']:g} % of the period at p99 "

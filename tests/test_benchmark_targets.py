@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 import sys
 from typing import Any
 
@@ -11,7 +10,7 @@ import pytest
 from benchmarks import timing
 
 
-def _row(rate: float = 1000.0, **figures: float) -> dict[str, Any]:
+def _row(rate: float = 1000.0, **figures: float | None) -> dict[str, Any]:
     """A benchmark row as :func:`benchmarks.timing.bench_rate` returns it, every target met
     unless ``figures`` say otherwise."""
     get = {"latency_p99_us": 420.0, "miss_share": 0.0004, "rig_lateness_p99_us": 6.0,
@@ -54,10 +53,11 @@ def test_a_run_within_every_target_meets_them_all() -> None:
     ({"rig_lateness_p99_us": 7.6}, "lateness_ratio"),          # 1.52× of 5 µs
     ({"logging_p99_us": 50.5}, "logging_share"),                # 5 % of 1 ms is 50 µs
     ({"plant_rss_mib": 200.0}, "rss_mib"),                      # each process
-    ({"first_sync_s": 3.0}, "first_sync_s"),
+    ({"first_sync_s": 3.01}, "first_sync_s"),
+    ({"latency_p99_us": None}, "latency_p99_us"),               # a figure missing
 ])
 def test_a_figure_at_or_past_its_limit_misses_that_target_only(
-        figures: dict[str, float], missed: str) -> None:
+        figures: dict[str, Any], missed: str) -> None:
     row = _row(**figures)
     met = timing.verdicts(row)
     assert [name for name, ok in met.items() if not ok] == [missed]
@@ -66,15 +66,17 @@ def test_a_figure_at_or_past_its_limit_misses_that_target_only(
     assert text.endswith("Every target met in 0 of 1 run.")
 
 
-def test_limits_that_are_inclusive_are_met_at_the_limit() -> None:
-    met = timing.verdicts(_row(rig_lateness_p99_us=7.5, logging_p99_us=50.0))
-    assert met["lateness_ratio"] and met["logging_share"]
+def test_limits_worded_within_or_at_most_are_met_at_the_limit() -> None:
+    met = timing.verdicts(_row(rig_lateness_p99_us=7.5, logging_p99_us=50.0,
+                               first_sync_s=3.0))
+    assert met["lateness_ratio"] and met["logging_share"] and met["first_sync_s"]
 
 
 def test_a_floor_under_a_microsecond_counts_as_one() -> None:
-    assert timing.lateness_ratio(_row(rig_lateness_p99_us=1.4, floor_lateness_p99_us=0.0)) \
-        == pytest.approx(1.4)
-    assert not timing.verdicts(_row(rig_lateness_p99_us=2.0,
+    row = _row(rig_lateness_p99_us=1.4, floor_lateness_p99_us=0.3)  # 4.7× without the rule
+    assert timing.lateness_ratio(row) == pytest.approx(1.4)
+    assert timing.verdicts(row)["lateness_ratio"]
+    assert not timing.verdicts(_row(rig_lateness_p99_us=1.6,
                                     floor_lateness_p99_us=0.3))["lateness_ratio"]
 
 
@@ -85,8 +87,10 @@ def test_the_logging_target_is_a_share_of_the_period() -> None:
 
 
 def test_runs_at_other_rates_and_failed_runs() -> None:
-    failed = {**_row(), "failed": "error: the plant exited with status 1"}
-    del failed["timing"]
+    # the keys bench_rate returns for a run that failed
+    failed = {key: value for key, value in _row().items()
+              if key in ("rate", "utc", "floor", "chain", "duration", "python_speed_us")}
+    failed.update(folder="/tmp/wmr-bench-1000-x", failed="error: the plant exited with status 1")
     text = timing.format_targets([_row(rate=500.0), _row(), failed, _row(latency_p99_us=612.0)])
     rows = [line for line in text.splitlines() if line.startswith("| 03:04")]
     assert len(rows) == 3
@@ -102,8 +106,15 @@ def test_the_main_table_shows_the_same_lateness_ratio() -> None:
     assert "| 0 / 8 / 12 / 1468 | 1.52 |" in table
 
 
-def test_a_repeat_below_one_is_a_usage_error() -> None:
-    result = subprocess.run([sys.executable, "-m", "benchmarks.timing", "--repeat", "0"],
-                            capture_output=True, text=True, check=False)
-    assert result.returncode == 2
-    assert result.stderr.strip().splitlines()[-1].endswith("--repeat must be 1 or more")
+def test_a_repeat_below_one_is_a_usage_error(monkeypatch: pytest.MonkeyPatch,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    def measure(*_: object) -> dict[str, Any]:
+        raise AssertionError("measured despite the usage error")
+
+    monkeypatch.setattr(timing, "bench_rate", measure)
+    monkeypatch.setattr(sys, "argv", ["timing", "--repeat", "0"])
+    with pytest.raises(SystemExit) as stop:
+        timing.main()
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(
+        "--repeat must be 1 or more")
