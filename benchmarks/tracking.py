@@ -1,6 +1,6 @@
 """Tracking benchmark: every controller on the same lock-step runs (issue "Hierarchical").
 
-Runs ``wmr-hil run --lockstep`` for every trajectory × scenario × controller (default:
+Runs ``wmr-hil run --lockstep --in-process`` for every trajectory × scenario × controller (default:
 circle, figure-eight, line × ideal, default, mismatch, payload × hierarchical,
 hierarchical-paper, kanayama-pi, backstepping), 60 s each from the default start 0.3 m /
 15° off the reference, two runs at a time, and computes from the logs: RMS and max position
@@ -13,7 +13,7 @@ of the paper's claim (:data:`CLAIM`: figure-eight, default scenario, the default
 the offset start) as ``tracking_from_offset_xy.png`` and ``tracking_from_offset_error.png``,
 drawn by ``wmr-logs report``'s own figures.
 
-    python -m benchmarks.tracking            # full table (about 30 min on 2 idle cores)
+    python -m benchmarks.tracking            # full table (48 runs, two at a time)
     python -m benchmarks.tracking --duration 20 --trajectories circle --jobs 2
 """
 
@@ -56,7 +56,9 @@ def run_case(trajectory: str, scenario: str, controller: str, duration: float,
              seed: int, root: Path) -> dict[str, Any]:
     """Run one lock-step case and return its metrics."""
     out = root / f"{trajectory}-{scenario}-{controller}"
-    cmd = [sys.executable, "-m", "wmr_hil", "run", "--lockstep", "--duration", str(duration),
+    # --in-process: the same logs, byte for byte, as the two-process run (tests/test_engine.py)
+    cmd = [sys.executable, "-m", "wmr_hil", "run", "--lockstep", "--in-process",
+           "--duration", str(duration),
            "--trajectory", trajectory, "--scenario", scenario, "--controller", controller,
            "--seed", str(seed), "--bus-kwargs", f"port={free_port()}", "--out", str(out)]
     result = subprocess.run(cmd, capture_output=True, text=True, check=False)
