@@ -261,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
                                   initial_pose=setup.initial_pose, check_stop=stop.check)
             if options.log_frames:
                 from logs.frames import FrameLogger
-                bus.hook = FrameLogger(log, node.log_time_ns)
+                bus.hook = FrameLogger(log, node.log_time_ns, lockstep=options.lockstep)
             host: HostCpuWindow | None = None
             try:
                 node.handshake()

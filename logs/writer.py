@@ -44,7 +44,7 @@ import os
 import struct
 import time
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -185,6 +185,7 @@ class LogWriter:
         self._channel_topics: dict[int, str] = {}
         self._schema_ids: dict[str, int] = {}
         self._closed = False
+        self._before_close: list[Callable[[], None]] = []
         self.sink_usage: dict[str, float] | None = None
         self._failure = ""
         self._failure_raised = False  # close() does not raise the same failure again
@@ -553,6 +554,11 @@ class LogWriter:
             raise LogFileError(self._sink_failure() or f'The log sink of "{self.path}" '
                                "has stopped")
 
+    def before_close(self, write_last: Callable[[], None]) -> None:
+        """Have :meth:`close` call ``write_last()`` first (a writer that holds records back:
+        :class:`logs.frames.FrameLogger`)."""
+        self._before_close.append(write_last)
+
     def close(self) -> None:
         """Write everything pending; wait until the sink has written the summary, the index
         and the footer and closed the file.
@@ -567,6 +573,8 @@ class LogWriter:
         """
         if self._closed:
             return
+        for write_last in self._before_close:
+            write_last()
         first_error: TypeError | None = None
         self._closed = True
         try:

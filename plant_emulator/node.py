@@ -232,9 +232,9 @@ class PlantNode:
             self.seq0 = seq
             self.sync_origin = time.perf_counter() if arrival is None else arrival
             self.substeps_done = 0
-            if self.bus_model is not None:
-                # the heartbeats' counter restarts: their bits on the modeled wire must not
-                # depend on how many the wall-clock handshake took
+            if self.lockstep or self.bus_model is not None:
+                # the heartbeats' counter restarts: their bits (on the modeled wire, in
+                # --log-frames) must not depend on how many the wall-clock handshake took
                 self.hb_counter = 0
             if self.bus_model is not None:
                 self._advance_on_bus(seq)

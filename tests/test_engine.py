@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from logs.reader import read_topic_table
 from logs.summary import summarize_run
 from wmr_hil.__main__ import build_parser
 from wmr_hil.engine import InProcessRun
@@ -32,8 +33,9 @@ def comparable(summary: dict[str, Any]) -> str:
     return json.dumps(rest, sort_keys=True)
 
 
-@pytest.mark.parametrize("extra", [(), ("--faults", FAULTS, "--scenario", "payload")],
-                         ids=["default", "faults-payload"])
+@pytest.mark.parametrize("extra", [(), ("--faults", FAULTS, "--scenario", "payload"),
+                                   ("--log-frames", "--faults", FAULTS)],
+                         ids=["default", "faults-payload", "log-frames"])
 def test_in_process_logs_equal_the_two_process_logs_byte_for_byte(
         tmp_path: Path, bus_port: int, extra: tuple[str, ...]) -> None:
     common = ("run", "--lockstep", "--duration", "3", "--seed", "11", *extra)
@@ -45,6 +47,9 @@ def test_in_process_logs_equal_the_two_process_logs_byte_for_byte(
         assert (tmp_path / "one" / log).read_bytes() == (tmp_path / "two" / log).read_bytes(), \
             f"{log} differs between the in-process and the two-process run"
     assert "tracking" in one.stdout
+    if "--log-frames" in extra:  # from the first SYNC on, in either process
+        frames = read_topic_table(tmp_path / "one" / "plant.mcap", "/can/frames")
+        assert frames["id"][0] == 0x080 and len(frames["id"]) > 3000
     if extra:  # the faults did something
         stats = json.loads((tmp_path / "one" / "run.json").read_text())["controller_stats"]
         assert sum(stats["faults_injected"].values()) > 0

@@ -217,11 +217,11 @@ def test_a_torque_applied_at_its_arrival_acts_from_then() -> None:
 
 @pytest.fixture(scope="module")
 def timed_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
-    """One lock-step run on the modeled wire with --log-frames, two without (its frames
-    before the first SYNC come on the wall clock, so a log of them cannot repeat)."""
+    """Lock-step runs on the modeled wire: with --log-frames, without, and with again."""
     root = tmp_path_factory.mktemp("bus_timing")
     folders = []
-    for name, extra in (("frames", ["--log-frames"]), ("a", []), ("b", [])):
+    for name, extra in (("frames", ["--log-frames"]), ("plain", []),
+                        ("again", ["--log-frames"])):
         folder = root / name
         result = wmr_hil("run", "--lockstep", "--duration", RUN_S, "-i", "udp_multicast",
                          "--bus-kwargs", f"port={free_port()}", "--bus-timing",
@@ -233,10 +233,12 @@ def timed_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Pa
 
 def test_same_seed_gives_byte_identical_logs_on_the_modeled_wire(
         timed_runs: tuple[Path, Path, Path]) -> None:
-    frames, a, b = timed_runs
+    frames, plain, again = timed_runs
     for log in ("plant.mcap", "controller.mcap"):
-        assert (a / log).read_bytes() == (b / log).read_bytes(), log
-    truth = [read_topic_table(f / "plant.mcap", "/plant/truth") for f in (frames, a)]
+        assert (frames / log).read_bytes() == (again / log).read_bytes(), log
+    assert len(read_topic_table(frames / "plant.mcap", "/can/frames")["id"]) > 0
+    # recording the frames does not change the run
+    truth = [read_topic_table(f / "plant.mcap", "/plant/truth") for f in (frames, plain)]
     for key in truth[0]:
         np.testing.assert_array_equal(truth[0][key], truth[1][key])
 

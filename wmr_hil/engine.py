@@ -179,6 +179,12 @@ class InProcessRun:
                                       drives=options.drives, sensors=options.resolved_sensors,
                                       initial_pose=setup.initial_pose,
                                       check_stop=self.check_stop)
+                if options.log_frames and self.folder is not None:
+                    from logs.frames import FrameLogger
+                    plant_bus.hook = FrameLogger(cast(LogWriter, plant_log),
+                                                 self.plant_node.log_time_ns, lockstep=True)
+                    ctrl_bus.hook = FrameLogger(cast(LogWriter, ctrl_log), node.log_time_ns,
+                                                lockstep=True)
                 try:
                     node.handshake()
                     node.run()

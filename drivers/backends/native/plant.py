@@ -111,7 +111,7 @@ def serve(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
                              bus_model=bus.model if isinstance(bus, TimedBus) else None)
             if options.log_frames:
                 from logs.frames import FrameLogger
-                bus.hook = FrameLogger(log, node.log_time_ns)
+                bus.hook = FrameLogger(log, node.log_time_ns, lockstep=options.lockstep)
             try:
                 node.serve(args.stop_after, check_stop=check_stop)
             except KeyboardInterrupt:
