@@ -13,6 +13,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import psutil
+
 from controller.estimator import EstimatorOptions, PoseEKF
 from controller.laws import CONTROLLER_NAMES, make_controller
 from controller.laws.base import TrackingController
@@ -204,9 +206,17 @@ def log_metadata(setup: ControllerSetup, options: RunOptions) -> dict[str, dict[
                            "lockstep": str(options.lockstep)}}
 
 
+def launch_time() -> float:
+    """When this run was launched [s, Unix time]: by ``wmr-hil run`` (it says so in
+    ``WMR_LAUNCH_TIME``), else when this process started."""
+    if "WMR_LAUNCH_TIME" in os.environ:
+        return float(os.environ["WMR_LAUNCH_TIME"])
+    return float(psutil.Process().create_time())
+
+
 def node_stats(node: ControllerNode, launch_unix: float) -> dict[str, Any]:
     """run.json's ``controller_stats`` of ``node``'s run, but for the process's CPU time and
-    the host's CPU shares (``launch_unix``: when ``wmr-hil run`` launched it, or NaN)."""
+    the host's CPU shares (``launch_unix``: :func:`launch_time`)."""
     bus = node.bus
     first = node.stats.first_sync_wall
     return {
@@ -276,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
                 node.safe_stop("fault")
                 raise
             finally:
-                launch = float(os.environ.get("WMR_LAUNCH_TIME", "nan"))
+                launch = launch_time()
                 update_run_json(folder, {"controller_stats": {
                     **node_stats(node, launch),
                     "process": process_usage(),

@@ -107,6 +107,17 @@ def test_lockstep_run_writes_the_run_folder_and_a_summary(tmp_path: Path, bus_po
     assert list(truth["seq"]) == list(range(4000))
 
 
+def test_run_json_records_the_free_port_the_run_chose(tmp_path: Path) -> None:
+    folder = tmp_path / "run"
+    result = wmr_hil("run", "--lockstep", "--duration", "2", "-i", "udp_multicast",
+                     "--out", str(folder))
+    assert result.returncode == 0, result.stderr
+    port = int(re.search(r"wmr-hil: bus udp_multicast \S+ port (\d+)", result.stderr)[1])
+    run = json.loads((folder / "run.json").read_text())["run"]
+    assert run["bus"]["kwargs"]["port"] == port
+    assert f"port={port}" in run["plant_argv"] and f"port={port}" in run["controller_argv"]
+
+
 def test_lockstep_runs_with_one_seed_are_identical_bit_for_bit(tmp_path: Path,
                                                                bus_port: int) -> None:
     for name, port in (("a", bus_port), ("b", bus_port + 1), ("c", bus_port + 2)):
@@ -348,6 +359,9 @@ def test_processes_run_alone_in_two_terminals(tmp_path: Path, bus_port: int) -> 
     assert_next_steps(plant_stderr, tmp_path, ["plant.mcap"])
     truth = read_topic_table(tmp_path / "plant.mcap", "/plant/truth")
     assert truth["seq"].size == 2000
+    # alone, the controller counts from its own start (its handshake waits for the plant)
+    stats = json.loads((tmp_path / "run.json").read_text())["controller_stats"]
+    assert 0.0 < stats["launch_to_first_sync_s"] < 120.0
 
 
 def test_controller_without_plant_times_out_with_a_hint(tmp_path: Path, bus_port: int) -> None:

@@ -218,6 +218,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     bus_kwargs = dict(getattr(args, "bus_kwargs", {}) or {})
     if choice.interface in HOST_LOCAL_INTERFACES and "port" not in bus_kwargs:
         bus_kwargs["port"] = _free_udp_port()
+    # the bus as the children open it (the free port chosen above included)
+    chosen = dataclasses.replace(choice, kwargs={**choice.kwargs, **bus_kwargs})
     folder = prepare_run_folder(options.out)
     common = _child_args(args, folder, bus_kwargs)
     plant_cmd = [sys.executable, "-m", "plant_emulator", *common]
@@ -239,12 +241,12 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     env = {**os.environ, "WMR_LAUNCH_TIME": repr(launch), "WMR_SUPERVISED": "1"}
     update_run_json(folder, {"run": {"command": ["wmr-hil", *argv], "launched_unix": launch,
                                      "plant_argv": plant_cmd[1:], "controller_argv":
-                                     ctrl_cmd[1:], "bus": choice.to_dict()}})
+                                     ctrl_cmd[1:], "bus": chosen.to_dict()}})
     tty = sys.stderr.isatty()
     port = f" port {bus_kwargs['port']}" if "port" in bus_kwargs else ""
     print(f"wmr-hil: bus {choice.interface} {choice.channel or ''}{port} ({choice.reason}); "
           f"run folder {folder}", file=sys.stderr)
-    attach = dataclasses.replace(choice, kwargs={**choice.kwargs, **bus_kwargs}).attach_command()
+    attach = chosen.attach_command()
     if attach is not None:
         print(f"wmr-hil: watch the bus with: {attach} (can.logger takes the same flags)",
               file=sys.stderr)
