@@ -16,8 +16,9 @@ run without the model. The markdown goes to stdout and ``docs/benchmarks/bus.md`
     python -m benchmarks.bus --duration 4 --rates 1000
     python -m benchmarks.bus --cost-only --write     # part 3: docs/benchmarks/bus-cost.md
 
-Part 3, what the model costs a node per cycle (CPU time): the lock-step model of one cycle,
-and in real time a frame's hand-over to the shared wire and one settle-and-read of it.
+Part 3, what the model costs a node per cycle (thread CPU time): in real time, each node's
+bus calls for one native 1 kHz cycle with the model against the same two nodes without it;
+and the lock-step model of one cycle.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import concurrent.futures
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +42,8 @@ from logs.summary import summarize_run
 
 REPORT = DOCS / "bus.md"
 COST_REPORT = DOCS / "bus-cost.md"
+#: a cost measurement's receive comes this long after the frames' modeled end [s]
+REST_MARGIN_S = 300e-6
 #: (label, -b/--fd/--data-bitrate flags, timing)
 BUSES = (
     ("500 kbit/s classic", ["-b", "500000"], BusTiming(500e3)),
@@ -152,67 +156,162 @@ def _rms(result: dict[str, Any]) -> str:
     return f"{result['rms_mm']:.2f}" if "rms_mm" in result else "—"
 
 
+def _node_frames(k: int) -> tuple[list[Any], list[Any]]:
+    """Cycle ``k``'s frames of a native 1 kHz run: (the controller's, the plant's), with
+    the pose fixes (20 Hz) and heartbeats (10 Hz) of the cycles that carry them."""
+    mk = codec.make_message
+    seq = k & 0xFFFF
+    controller = [mk("SYNC", {"seq": seq})]
+    controller += [mk(n, {"torque": 0.5 + 1e-4 * (k % 97), "seq": seq, "flags": 1})
+                   for n in ("TORQUE_L", "TORQUE_R")]
+    plant = [mk("IMU", {"yaw_rate": 1e-3 * (k % 89), "seq": seq, "status": 0}),
+             mk("ENCODER_L", {"position": 7 * k, "velocity": 1.0, "seq": seq}),
+             mk("ENCODER_R", {"position": 9 * k, "velocity": 1.2, "seq": seq})]
+    if k % 50 == 0:
+        plant += [mk("POSE_FIX_XY", {"x": 1e-3 * (k % 500), "y": 0.2, "seq": seq}),
+                  mk("POSE_FIX_HEADING", {"heading": 0.1, "seq": seq, "quality": 90})]
+    if k % 100 == 0:
+        controller.append(mk("HEARTBEAT_CONTROLLER", {"state": 1, "error": 0,
+                                                      "counter": (k // 100) & 0xFF}))
+        plant += [mk(f"HEARTBEAT_{n}", {"state": 1, "error": 0, "counter": (k // 100) & 0xFF})
+                  for n in ("DRIVE_LEFT", "DRIVE_RIGHT", "IMU", "POSE_SENSOR")]
+    return controller, plant
+
+
+def _rest(timing: BusTiming, frames: list[Any]) -> None:
+    """Sleep (not measured) until ``frames``, handed over back to back now, are off the
+    wire, and a margin for their datagrams: the next look finds them due."""
+    time.sleep(sum(timing.times(timing.bits_of(m))[1] for m in frames) + REST_MARGIN_S)
+
+
+def _take(bus: Any, count: int) -> int:
+    """Receive until ``count`` frames came (or a second passed); how many are missing."""
+    end = time.perf_counter() + 1.0
+    while count > 0 and time.perf_counter() < end:
+        count -= len(bus.recv_all(0.05))
+    return max(count, 0)
+
+
+def _node_pairs(timing: BusTiming) -> dict[str, tuple[Any, Any]]:
+    """(controller's bus, plant's bus) on a host-local bus of their own, without the model
+    (``off``) and with it as a real-time run wires it (``on``: :func:`wrap_timed`, the
+    controller keeping the run's wire figures)."""
+    from drivers.bus import BusChoice, FrameBus, HostLocalMulticastBus, NodeBus
+    from drivers.timedbus import wrap_timed
+
+    pairs = {}
+    for name in ("off", "on"):
+        port = free_port()
+        nodes: list[FrameBus] = [NodeBus(HostLocalMulticastBus(port=port), f"wmr-bench-{role}-{port}")
+                 for role in ("controller", "plant")]
+        if name == "on":
+            choice = BusChoice("udp_multicast", "239.74.163.2", {"port": port}, "benchmark")
+            nodes = [wrap_timed(bus, BusTimingConfig(timing), role=role, period_s=1e-3,
+                                lockstep=False, choice=choice)
+                     for bus, role in zip(nodes, ("controller", "plant"), strict=True)]
+        pairs[name] = (nodes[0], nodes[1])
+    return pairs
+
+
+def _node_cycle(pair: tuple[Any, Any], timing: BusTiming, k: int) -> tuple[int, int, int]:
+    """One native cycle between ``pair``'s nodes, each look finding its frames due: the
+    controller's and the plant's thread CPU time in their bus calls [ns], frames missing."""
+    controller, plant = pair
+    sent, answer = _node_frames(k)
+    sync, commands = sent[:1], sent[1:]
+    clock = time.thread_time_ns
+    t0 = clock()
+    for msg in sync:
+        controller.send(msg)
+    c_ns = clock() - t0
+    _rest(timing, sync)
+    t0 = clock()
+    lost = _take(plant, len(sync))
+    for msg in answer:
+        plant.send(msg)
+    p_ns = clock() - t0
+    _rest(timing, answer)
+    t0 = clock()
+    lost += _take(controller, len(answer))
+    for msg in commands:
+        controller.send(msg)
+    c_ns += clock() - t0
+    _rest(timing, commands)
+    t0 = clock()
+    lost += _take(plant, len(commands))
+    p_ns += clock() - t0
+    return c_ns, p_ns, lost
+
+
 def cost_table(cycles: int) -> str:
-    """Part 3 as markdown: the CPU time [us] the model costs a node, p50/p99 over
-    ``cycles`` cycles of the native frame set at 1 kHz, 1 Mbit/s (thread CPU time)."""
+    """Part 3 as markdown: the thread CPU time [us] the model costs a node per cycle of the
+    native frame set at 1 kHz, 1 Mbit/s classic, p50/p99 over ``cycles`` cycles."""
     import os
-    import time
 
     import numpy as np
 
-    from drivers.sharedwire import SharedWire, tag_code
     from drivers.timedbus import LockstepBusModel
 
-    def cycle(k: int) -> tuple[list[Any], list[Any], list[Any]]:
-        mk = codec.make_message
-        return ([mk("SYNC", {"seq": k & 0xFFFF})],
-                [mk("IMU", {"yaw_rate": 0.001 * k, "seq": k & 0xFFFF, "status": 0}),
-                 mk("ENCODER_L", {"position": 7 * k, "velocity": 1.0, "seq": k & 0xFFFF}),
-                 mk("ENCODER_R", {"position": 9 * k, "velocity": 1.2, "seq": k & 0xFFFF})],
-                [mk(n, {"torque": 0.5, "seq": k & 0xFFFF, "flags": 1})
-                 for n in ("TORQUE_L", "TORQUE_R")])
-
-    model = LockstepBusModel(BusTimingConfig(BusTiming(1e6)), 1e-3)
+    timing = BusTiming(1e6)
+    model = LockstepBusModel(BusTimingConfig(timing), 1e-3)
     lockstep = []
     for k in range(cycles):
-        sync, answer, commands = cycle(k)
-        t0 = time.thread_time()
-        for msg in sync:
-            model.controller_frame(msg)
+        sent, answer = _node_frames(k)
+        t0 = time.thread_time_ns()
+        model.controller_frame(sent[0])
         for msg in answer:
             model.plant_frame(msg)
-        for msg in commands:
+        for msg in sent[1:]:
             model.controller_frame(msg)
-        lockstep.append(time.thread_time() - t0)
-    wire = SharedWire(f"bench-{os.getpid()}", BusTiming(1e6))
-    send, poll = [], []
+        lockstep.append(time.thread_time_ns() - t0)
+    pairs = _node_pairs(timing)
+    cpu: dict[str, tuple[list[int], list[int]]] = {name: ([], []) for name in pairs}
+    lost = 0
+    loads = [os.getloadavg()[0]]
     try:
-        code = tag_code("bench")
         for k in range(cycles):
-            sync, answer, commands = cycle(k)
-            for msg in (*sync, *answer, *commands):
-                t0 = time.thread_time()
-                wire.hand_over(code, msg, time.perf_counter())
-                send.append(time.thread_time() - t0)
-            t0 = time.thread_time()
-            wire.settle(time.perf_counter() + 1e-3)
-            wire.read_placed()
-            poll.append(time.thread_time() - t0)
+            for name, pair in pairs.items():  # interleaved: both see the same host
+                c_ns, p_ns, missing = _node_cycle(pair, timing, k)
+                cpu[name][0].append(c_ns)
+                cpu[name][1].append(p_ns)
+                lost += missing
+        loads.append(os.getloadavg()[0])
     finally:
-        wire.close()
+        for pair in pairs.values():
+            for bus in pair:
+                bus.shutdown()
 
-    def row(name: str, values: list[float]) -> str:
-        p50, p99 = (float(np.percentile(values, q)) * 1e6 for q in (50, 99))
-        return f"| {name} | {p50:.1f} | {p99:.1f} |"
+    def pct(values: list[int], q: float) -> float:
+        return float(np.percentile(values, q)) * 1e-3
 
-    load = os.getloadavg()[0]
-    return "\n".join([
-        (f"Host load average {load:.1f} on {os.cpu_count()} CPUs while measured "
-        "(thread CPU time, so a busy host inflates it less than wall time).\n"),
-        "| what (one node) | p50 [µs] | p99 [µs] |", "|---|---|---|",
-        row("lock-step: one cycle's model (SYNC, 3 sensor frames, 2 torques)", lockstep),
-        row("real time: one frame handed over to the shared wire", send),
-        row("real time: one settle and read of the shared wire", poll)])
+    lines = [
+        (f"Host load average {loads[0]:.1f} to {loads[-1]:.1f} on {os.cpu_count()} CPUs while "
+         f"measured; {cycles} cycles, thread CPU time (`time.thread_time_ns`: a busy host "
+         "inflates it less than wall time, but its caches still do, most at p99)."),
+        "",
+        ("A node cycle: the node's bus calls for one cycle of the native frame set at 1 kHz on "
+         "1 Mbit/s classic: the controller sends SYNC, receives IMU and both encoders (every "
+         "50th cycle also the two pose fixes, every 100th four heartbeats) and sends both "
+         "torques (every 100th cycle its heartbeat); the plant the converse. Each receive "
+         "comes after the frames' modeled end (the wait for the wire is not in it), so the "
+         "difference is the model's bookkeeping: hand-over to the shared wire, settling it, "
+         "reading its records, matching and releasing the held frames, and the controller's "
+         "run figures. *off*: the same two nodes on a host-local bus without the model, "
+         "measured in the same loop."),
+        "",
+        ("| one node, per cycle | off p50 / p99 [µs] | on p50 / p99 [µs] | "
+         "added p50 / p99 [µs] |"), "|---|---|---|---|"]
+    for i, role in enumerate(("controller", "plant")):
+        off, on = cpu["off"][i], cpu["on"][i]
+        lines.append(
+            f"| {role}: real-time node cycle | {pct(off, 50):.1f} / {pct(off, 99):.1f} | "
+            f"{pct(on, 50):.1f} / {pct(on, 99):.1f} | {pct(on, 50) - pct(off, 50):.1f} / "
+            f"{pct(on, 99) - pct(off, 99):.1f} |")
+    lines.append(f"| lock-step: one cycle's model (both nodes' frames, one node) | — | "
+                 f"{pct(lockstep, 50):.1f} / {pct(lockstep, 99):.1f} | — |")
+    if lost:
+        lines += ["", f"{lost} frames did not come within a second (lost datagrams)."]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -226,8 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames-only", action="store_true", help="part 1 only")
     parser.add_argument("--cost-only", action="store_true",
                         help=f"part 3 only, written to {COST_REPORT.name}")
-    parser.add_argument("--cost-cycles", type=int, default=5000,
-                        help="cycles of the cost measurement (5000)")
+    parser.add_argument("--cost-cycles", type=int, default=3000,
+                        help="cycles of the cost measurement (3000)")
     parser.add_argument("--write", action="store_true", help=f"also write {REPORT}")
     args = parser.parse_args(argv)
     if args.cost_only:
