@@ -37,7 +37,9 @@ intermission after it, which :attr:`FrameBits.bits` includes and the bus load co
 
 from __future__ import annotations
 
+import array
 import functools
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -47,6 +49,7 @@ __all__ = [
     "DEFAULT_BITRATE",
     "FD_LENGTHS",
     "FrameBits",
+    "classic_bit_count",
     "crc_bits",
     "frame_bit_string",
     "frame_bits",
@@ -235,9 +238,11 @@ def frame_bits(arbitration_id: int, data: bytes = b"", *, extended: bool = False
                brs: bool = False, esi: bool = False) -> FrameBits:
     """The bits of a frame on the wire: the count of :func:`frame_bit_string`, made fast.
 
-    The same sequence, built as a string of '0'/'1'; the CRC-15 from a byte table; the stuff
-    bits found by string search (:func:`_stuff_count`): several times faster than building
-    the stuffed bits as a list, which matters at the control rate. Counts are cached.
+    Classic frames from integers (:func:`classic_bit_count`: the CRC-15 and the stuff bits
+    from tables); FD frames built as a string of '0'/'1', the stuff bits found by string
+    search (:func:`_stuff_count`). Both many times faster than building the stuffed bits as
+    a list, which matters at the control rate: the real-time model counts every frame a
+    node sends. Counts are cached.
     """
     if remote and fd:
         raise ValueError("CAN FD has no remote frames")
@@ -249,15 +254,16 @@ def frame_bits(arbitration_id: int, data: bytes = b"", *, extended: bool = False
         return cached
     length = len(data) if not remote else (0 if dlc is None else dlc)
     code = _dlc_code(length, fd)
-    head = "".join(map(str, _head(arbitration_id, extended, remote, fd, brs, esi, code)))
-    body = head + (format(int.from_bytes(data, "big"), f"0{8 * len(data)}b")
-                   if data and not remote else "")
     tail = _TAIL_BITS + INTERMISSION_BITS
     if not fd:
-        sequence = body + format(_crc_table(body, CRC15), "015b")
-        stuffed = len(sequence) + _stuff_count(sequence, at_end=True)
-        bits = FrameBits(stuffed + tail, 0, stuffed - len(sequence), 0)
+        total = classic_bit_count(arbitration_id, b"" if remote else data, extended=extended,
+                                  remote=remote, dlc=code)
+        unstuffed = unstuffed_stuffable_bits(0 if remote else length, extended=extended) + tail
+        bits = FrameBits(total, 0, total - unstuffed, 0)
     else:
+        head = "".join(map(str, _head(arbitration_id, extended, remote, fd, brs, esi, code)))
+        body = head + (format(int.from_bytes(data, "big"), f"0{8 * len(data)}b")
+                       if data else "")
         count = _stuff_count(body, at_end=False)
         field = 4 + (CRC17 if length <= 16 else CRC21)[1]
         fixed = -(-field // 4)
@@ -273,6 +279,111 @@ def frame_bits(arbitration_id: int, data: bytes = b"", *, extended: bool = False
         _BITS_CACHE.clear()
     _BITS_CACHE[key] = bits
     return bits
+
+
+def _stuff_tables() -> tuple[tuple[int, ...], tuple[tuple[int, ...], ...]]:
+    """Bit stuffing (:func:`stuff`, stuffing at the end) as a state machine run a byte at a
+    time. State 0: before the first bit; 1 + 4·bit + (run − 1): after a run of 1..4 equal
+    bits (a stuff bit starts a run of one). ``table[state << 8 | byte]``: the stuff bits
+    inserted << 4 | the next state. ``part[r][state << r | bits]``: the same for ``r``
+    bits (0..8)."""
+    def run(state: int, value: int, width: int) -> int:
+        inserted = 0
+        for i in range(width - 1, -1, -1):
+            bit = (value >> i) & 1
+            if state and (state - 1) >> 2 == bit:
+                length = ((state - 1) & 3) + 2
+                if length == 5:
+                    inserted += 1
+                    state = 1 + 4 * (1 - bit)  # the stuff bit, a run of one
+                else:
+                    state = 1 + 4 * bit + length - 1
+            else:
+                state = 1 + 4 * bit
+        return inserted << 4 | state
+    part = tuple(tuple(run(state, value, r) for state in range(9) for value in range(1 << r))
+                 for r in range(9))
+    return part[8], part
+
+
+_STUFF, _STUFF_PART = _stuff_tables()
+_CRC15_BYTES: tuple[int, ...] = ()
+
+
+@functools.cache
+def _wide_tables() -> tuple[array.array, bytes, tuple[struct.Struct, ...]]:
+    """16-bit steps for :func:`classic_bit_count`, composed from the 8-bit ones: the CRC-15
+    register after 16 bits (``crc[(register << 1) ^ word]``: the register, one bit narrower
+    than the word, top-aligned on it), the stuffing (``stuff[state << 16 | word]``), and the
+    big-endian words (and last odd byte) of each data length 0..8."""
+    import numpy as np
+
+    words = np.arange(1 << 16)
+    high, low = words >> 8, words & 0xFF
+    byte_crc = np.array(_crc_table_of(CRC15))
+    first = byte_crc[high]
+    crc = ((first << 8) & 0x7FFF) ^ byte_crc[((first >> 7) ^ low) & 0xFF]
+    byte_stuff = np.array(_STUFF).reshape(9, 256)
+    step = byte_stuff[:, high]  # (9 states, words)
+    then = byte_stuff[step & 15, low]
+    stuffed = ((step >> 4) + (then >> 4)) << 4 | (then & 15)
+    layouts = tuple(struct.Struct(">" + "H" * (n // 2) + "B" * (n % 2)) for n in range(9))
+    return (array.array("H", crc.astype(np.uint16).tobytes()),
+            stuffed.astype(np.uint8).tobytes(), layouts)
+
+
+#: (CRC-15 register, stuffing state, stuff bits) after SOF through DLC, by (id, extended,
+#: remote, length)
+_HEADS: dict[tuple[int, bool, bool, int], tuple[int, int, int]] = {}
+
+
+def classic_bit_count(arbitration_id: int, data: bytes | bytearray = b"", *,
+                      extended: bool = False, remote: bool = False, dlc: int | None = None
+                      ) -> int:
+    """A classic frame's bits on the wire, intermission included: :func:`frame_bits`'s
+    ``bits`` for it, uncached and without the :class:`FrameBits`. For the real-time model,
+    which counts every frame a node sends: the state after SOF through DLC is kept per
+    frame kind, the data and the CRC go through 16-bit tables (built at the first call).
+
+    :raises ValueError: as :func:`frame_bits`
+    """
+    global _CRC15_BYTES
+    if remote and data:
+        raise ValueError("a remote frame carries no data")
+    length = len(data) if not remote else (0 if dlc is None else dlc)
+    key = (arbitration_id, extended, remote, length)
+    head = _HEADS.get(key)
+    if head is None:
+        bits = _head(arbitration_id, extended, remote, False, False, False,
+                     _dlc_code(length, False))
+        state = inserted = 0
+        for bit in bits:
+            entry = _STUFF_PART[1][state << 1 | bit]
+            inserted += entry >> 4
+            state = entry & 15
+        if len(_HEADS) >= _BITS_CACHE_SIZE:
+            _HEADS.clear()
+        head = _HEADS[key] = (crc_bits(bits, CRC15), state, inserted)
+        _CRC15_BYTES = _crc_table_of(CRC15)
+    crc_table, stuff_table, layouts = _wide_tables()
+    crc, state, inserted = head
+    n = 0 if remote else len(data)
+    if n:
+        words = layouts[n].unpack(data)
+        for word in words[:n // 2]:
+            crc = crc_table[(crc << 1) ^ word]
+            entry = stuff_table[state << 16 | word]
+            inserted += entry >> 4
+            state = entry & 15
+        if n % 2:
+            byte = words[-1]
+            crc = ((crc << 8) & 0x7FFF) ^ _CRC15_BYTES[((crc >> 7) ^ byte) & 0xFF]
+            entry = _STUFF[state << 8 | byte]
+            inserted += entry >> 4
+            state = entry & 15
+    entry = _STUFF[state << 8 | crc >> 7]
+    inserted += (entry >> 4) + (_STUFF_PART[7][(entry & 15) << 7 | (crc & 0x7F)] >> 4)
+    return (39 if extended else 19) + 8 * n + 15 + inserted + _TAIL_BITS + INTERMISSION_BITS
 
 
 #: recent frames' counts (heartbeats, NMT and many sensor frames repeat)
@@ -310,21 +421,6 @@ def _crc_table_of(poly_width: tuple[int, int]) -> tuple[int, ...]:
             crc = ((crc << 1) ^ poly) & mask if crc & top else (crc << 1) & mask
         table.append(crc)
     return tuple(table)
-
-
-def _crc_table(bits: str, poly_width: tuple[int, int]) -> int:
-    """:func:`crc_bits` of ``bits`` ('0'/'1', init 0): its leading bits one by one, the rest
-    a byte at a time from a table."""
-    lead = len(bits) % 8
-    crc = crc_bits([int(b) for b in bits[:lead]], poly_width)
-    width = poly_width[1]
-    mask = (1 << width) - 1
-    table = _crc_table_of(poly_width)
-    shift = width - 8
-    rest = len(bits) - lead
-    for byte in int(bits[lead:] or "0", 2).to_bytes(rest // 8, "big"):
-        crc = ((crc << 8) & mask) ^ table[((crc >> shift) ^ byte) & 0xFF]
-    return crc
 
 
 def frame_bits_of(msg: can.Message) -> FrameBits:

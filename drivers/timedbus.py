@@ -424,8 +424,11 @@ class WireStats:
         if can_id == _SYNC_ID:
             seq = self._seq = codec.unwrap_seq(self._seq, int.from_bytes(data[:2], "little"))
             self._sync_at[seq] = enqueued_s
-            for old in [s for s in self._sync_at if s < seq - 64]:
-                del self._sync_at[old]
+            while self._sync_at:  # in cycle order: the oldest first
+                oldest = next(iter(self._sync_at))
+                if oldest >= seq - 64:
+                    break
+                del self._sync_at[oldest]
             if wait > 0.0 and (self.worst_sync is None or wait > self.worst_sync[0]):
                 behind = [i for s, e, i in self._recent if s < enqueued_s < e]
                 self.worst_sync = (wait, seq, behind[-1] if behind else None)
@@ -562,7 +565,8 @@ def wrap_timed(bus: FrameBus, config: BusTimingConfig | None, *, role: str, peri
                         record.data, record.enqueued_s, record.start_s, record.end_s,
                         record.idle_s)
 
-    timed = RealTimeTimedBus(bus, SharedWire(name, config.timing), on_record=note)
+    timed = RealTimeTimedBus(bus, SharedWire(name, config.timing),
+                             on_record=note if figures is not None else None)
     timed.figures = figures
     return timed
 
