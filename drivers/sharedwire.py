@@ -38,7 +38,7 @@ from drivers.bus import CountingBusWrapper, FrameBus, FrameHook
 from drivers.bustime import classic_bit_count
 from drivers.wire import BusTiming
 
-__all__ = ["Placed", "RealTimeTimedBus", "SharedWire", "tag_code"]
+__all__ = ["Placed", "RealTimeTimedBus", "Record", "SharedWire", "placed_of", "tag_code"]
 
 #: records of frames this node did not receive are forgotten after this long [s]
 FORGET_S = 1.0
@@ -112,6 +112,16 @@ class Placed(NamedTuple):
         return self.start_s - self.enqueued_s
 
 
+#: a ring record as read: order, sender tag code, id, handed over, SOF, delivery, idle [s],
+#: dlc, the first 8 data bytes (zero-padded)
+Record = tuple[int, int, int, float, float, float, float, int, bytes]
+
+
+def placed_of(record: Record) -> Placed:
+    """A ring record as a :class:`Placed`."""
+    return Placed(*record[:7], record[8][:record[7]])
+
+
 class SharedWire:
     """One bus's wire in ``/dev/shm/wmr-wire-<name>``, opened by every node on it.
 
@@ -147,6 +157,8 @@ class SharedWire:
             os.close(self._fd)
             raise
         self._classic = not timing.fd
+        self._bitrate = timing.bitrate
+        self._intermission_s = 3 / timing.bitrate  # as BusTiming.times has it
         classic_bit_count(0)  # its tables, before the first frame
         #: the write sequence and next placement instant of the last look (:meth:`look`)
         self._seen_seq = -1
@@ -173,12 +185,11 @@ class SharedWire:
         """(SOF to delivery, SOF to the end of the intermission) [s] of ``msg`` on this
         bus: :meth:`BusTiming.times` of its bits, counted without building them on a
         classic bus."""
-        timing = self.timing
         if self._classic and not msg.is_fd:
             busy = classic_bit_count(msg.arbitration_id, msg.data, extended=msg.is_extended_id,
-                                     remote=msg.is_remote_frame, dlc=msg.dlc) / timing.bitrate
-            return busy - 3 / timing.bitrate, busy
-        return timing.times(timing.bits_of(msg))
+                                     remote=msg.is_remote_frame, dlc=msg.dlc) / self._bitrate
+            return busy - self._intermission_s, busy
+        return self.timing.times(self.timing.bits_of(msg))
 
     def hand_over(self, tag: int, msg: can.Message, now: float | None = None) -> None:
         """Record ``msg`` as handed over by node ``tag`` at ``now`` [s] (None: the clock,
@@ -187,7 +198,7 @@ class SharedWire:
         pending, so the node that looks next places as this one would have), unless
         :data:`MAX_PENDING` frames are pending."""
         to_end, to_idle = self.durations(msg)
-        data = bytes(msg.data[:8])
+        data = msg.data if len(msg.data) <= 8 else bytes(msg.data[:8])
         m = self._map
         fcntl.flock(self._fd, fcntl.LOCK_EX)
         try:
@@ -266,12 +277,12 @@ class SharedWire:
             _PENDING.pack_into(m, _PENDING_AT + i * _PENDING.size, *f)
         return idle, placed, frames[0][3] if frames else 0.0, len(frames)
 
-    def look(self, now: float, skip: int | None = None) -> tuple[list[Placed], float]:
-        """Settle the wire at ``now`` and read it: the frames placed since the last read (at
-        most the ring's worth) but those of sender ``skip``, in wire order, and the next
-        instant a pending frame can be placed [s] (inf: none pending). Without a lock unless
-        a frame is due to be placed; one read of the write sequence when no writer wrote
-        since the last look."""
+    def look(self, now: float, skip: int | None = None) -> tuple[list[Record], float]:
+        """Settle the wire at ``now`` and read it: the records placed since the last read
+        (at most the ring's worth) but those of sender ``skip``, in wire order, and the
+        next instant a pending frame can be placed [s] (inf: none pending). Without a lock
+        unless a frame is due to be placed; one read of the write sequence when no writer
+        wrote since the last look."""
         if _SEQ.unpack_from(self._map, _SEQ_AT)[0] == self._seen_seq and now < self._next_at:
             return [], self._next_at
         seq, idle, _, placed, first, pending = self._header()
@@ -281,7 +292,7 @@ class SharedWire:
         self._next_at = max(idle, first) if pending else _INF
         return (self._read(seq, placed, skip) if placed != self.cursor else []), self._next_at
 
-    def _read(self, seq: int, placed: int, skip: int | None = None) -> list[Placed]:
+    def _read(self, seq: int, placed: int, skip: int | None = None) -> list[Record]:
         """The records from the cursor to ``placed`` but those of sender ``skip``, counted
         by the header of write sequence ``seq``."""
         m = self._map
@@ -298,14 +309,12 @@ class SharedWire:
             if lapped > 0:
                 raw = raw[lapped:]
         self.cursor = placed
-        make = Placed._make
-        return [make((o, t, i, e, s, d, w, data[:dlc]))
-                for o, t, i, e, s, d, w, dlc, data in raw if t != skip]
+        return raw if skip is None else [r for r in raw if r[1] != skip]
 
     def read_placed(self) -> list[Placed]:
         """The frames placed since the last read (at most the ring's worth), in wire order."""
         seq, _, _, placed, _, _ = self._header()
-        return self._read(seq, placed) if placed != self.cursor else []
+        return [placed_of(r) for r in self._read(seq, placed)] if placed != self.cursor else []
 
     def close(self) -> None:
         """Unmap and close, and remove the file (the nodes that have it mapped keep it);
@@ -343,12 +352,12 @@ class RealTimeTimedBus(CountingBusWrapper):
         self.hook: FrameHook | None = inner.hook
         inner.hook = None
         self._code = tag_code(inner.tag)
-        self._codes: dict[str, int] = {}
+        self._codes: dict[Any, int] = {}
         #: received frames not handed over yet: [frame, (tag code, id, data), when it came
         #: (perf_counter [s]), its record once found]
         self._held: list[list[Any]] = []
         #: other nodes' records not matched to a received frame yet, by (tag code, id, data)
-        self._records: dict[tuple[int, int, bytes], list[Placed]] = {}
+        self._records: dict[tuple[int, int, bytes], list[Record]] = {}
         self._stored = 0
         #: the earliest instant a held frame can be handed over, from the last look [s]
         self._due = _INF
@@ -392,28 +401,31 @@ class RealTimeTimedBus(CountingBusWrapper):
             now = time.perf_counter()
 
     def _hold(self, frames: list[can.Message], now: float) -> None:
-        codes = self._codes
+        codes, held = self._codes, self._held
         for msg in frames:
-            channel = str(msg.channel)
-            code = codes.get(channel)
+            code = codes.get(msg.channel)
             if code is None:
-                code = codes[channel] = tag_code(channel)
-            self._held.append([msg, (code, msg.arbitration_id, bytes(msg.data[:8])), now,
-                               None])
+                code = codes[msg.channel] = tag_code(str(msg.channel))
+            held.append([msg, (code, msg.arbitration_id, bytes(msg.data[:8])), now, None])
 
     def _release(self, now: float) -> list[can.Message]:
+        on_record, own = self.on_record, self._code
         # a node's own frames are of no use to it but for the figures
-        records, next_at = self.wire.look(now, None if self.on_record else self._code)
+        records, next_at = self.wire.look(now, None if on_record else own)
         store = self._records
-        if records:
-            on_record, own = self.on_record, self._code
-            for record in records:
-                if on_record is not None:
-                    on_record(record)
-                if record.tag != own:
-                    store.setdefault(record[1:3] + (record.data,), []).append(record)
-                    self._stored += 1
-        ready: list[tuple[Placed, can.Message]] = []
+        for record in records:
+            if on_record is not None:
+                on_record(placed_of(record))
+                if record[1] == own:
+                    continue
+            key = (record[1], record[2], record[8][:record[7]])
+            found = store.get(key)
+            if found is None:
+                store[key] = [record]
+            else:
+                found.append(record)
+            self._stored += 1
+        ready: list[list[Any]] = []
         unmodeled: list[can.Message] = []
         keep = []
         due = _INF
@@ -427,10 +439,10 @@ class RealTimeTimedBus(CountingBusWrapper):
                     if not found:
                         del store[held[1]]
             if record is not None:
-                if record.end_s <= now:
-                    ready.append((record, held[0]))
+                if record[5] <= now:
+                    ready.append(held)
                     continue
-                due = min(due, record.end_s)
+                due = min(due, record[5])
             elif now - held[2] >= UNMODELED_S:
                 unmodeled.append(held[0])
                 continue
@@ -449,16 +461,17 @@ class RealTimeTimedBus(CountingBusWrapper):
         if not ready:
             return unmodeled
         if len(ready) > 1:
-            ready.sort(key=lambda rm: rm[0].start_s)
+            ready.sort(key=lambda held: held[3][4])  # by SOF: wire order
         wall = time.time() - time.perf_counter()
         out = unmodeled
         hook = self.hook
         timed = None if hook is None else getattr(hook, "record_timed", None)
-        for record, msg in ready:
-            msg.timestamp = record.end_s + wall
+        for msg, _, _, record in ready:
+            msg.timestamp = record[5] + wall
             out.append(msg)
             if timed is not None:
-                timed(msg, "rx", _on_wall_clock(record, wall), log_ns=time.time_ns())
+                timed(msg, "rx", _on_wall_clock(placed_of(record), wall),
+                      log_ns=time.time_ns())
             elif hook is not None:
                 hook(msg, "rx")
         return out
@@ -467,7 +480,7 @@ class RealTimeTimedBus(CountingBusWrapper):
         """Drop the records older than :data:`FORGET_S` (frames this node never got)."""
         old = now - FORGET_S
         for key in list(self._records):
-            kept = [r for r in self._records[key] if r.end_s > old]
+            kept = [r for r in self._records[key] if r[5] > old]
             self._stored -= len(self._records[key]) - len(kept)
             if kept:
                 self._records[key] = kept

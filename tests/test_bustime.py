@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from drivers import protocol
 from drivers.bustime import (
     FD_LENGTHS,
+    classic_bit_count,
     frame_bit_string,
     frame_bits,
     frame_bits_of,
@@ -242,3 +243,25 @@ def test_the_fast_count_is_the_length_of_the_bit_string(fd: bool, extended: bool
     brs = brs and fd
     assert frame_bits(can_id, data, extended=extended, fd=fd, brs=brs) == frame_bit_string(
         can_id, data, extended=extended, fd=fd, brs=brs)[1]
+
+
+@settings(max_examples=400, deadline=None)
+@given(extended=st.booleans(), remote=st.booleans(), data=st.binary(max_size=8),
+       can_id=st.integers(0, (1 << 29) - 1), dlc=st.integers(0, 8))
+def test_the_table_count_is_the_count_of_the_bits_as_sent(extended: bool, remote: bool,
+                                                          data: bytes, can_id: int,
+                                                          dlc: int) -> None:
+    """classic_bit_count (the real-time model's: 16-bit tables, the head's state kept per
+    frame kind) against the frame built bit by bit and stuffed as a list."""
+    can_id = can_id if extended else can_id & 0x7FF
+    data = b"" if remote else data
+    sent, bits = frame_bit_string(can_id, data, extended=extended, remote=remote, dlc=dlc)
+    assert classic_bit_count(can_id, bytearray(data), extended=extended, remote=remote,
+                             dlc=dlc) == bits.bits == len(sent)
+
+
+def test_the_table_count_at_each_frame_kinds_stuffing_extremes() -> None:
+    for frame in protocol.FRAMES:
+        for data in stuffing_extremes(frame.frame_id, frame.length):
+            assert classic_bit_count(frame.frame_id, data) == \
+                frame_bit_string(frame.frame_id, data)[1].bits, frame.name

@@ -15,7 +15,7 @@ import pytest
 from drivers import codec
 from drivers.bus import HostLocalMulticastBus, NodeBus
 from drivers.bustime import frame_bits
-from drivers.sharedwire import RealTimeTimedBus, SharedWire, tag_code
+from drivers.sharedwire import RING, Placed, RealTimeTimedBus, SharedWire, tag_code
 from drivers.wire import BusTiming
 
 
@@ -122,3 +122,141 @@ def test_a_real_time_run_never_hands_a_frame_over_before_its_modeled_end(
         # the log time is when the node got it; the wall clock and the model's agree to
         # the microsecond they were converted with
         assert np.all(frames["t"][rx] >= frames["bus_end_s"][rx] - 1e-5), process
+
+
+# -- the lock-free read path and the placement, on the wire file itself -----------------------
+
+_WRITER = """
+import sys
+from drivers.sharedwire import SharedWire
+from drivers.wire import BusTiming
+import can
+wire = SharedWire(sys.argv[1], BusTiming(1e6), sys.argv[2])
+for k in range(int(sys.argv[3])):
+    msg = can.Message(arbitration_id=k % 2048, data=k.to_bytes(8, "little"),
+                      is_extended_id=False)
+    wire.hand_over(7, msg, 1.0 + k * 1e-3)
+    wire.settle(1.0 + k * 1e-3 + 5e-4)  # places it: the wire is idle 1 ms apart
+"""
+
+
+def _consistent(record: Placed) -> bool:
+    """Whether every field of ``record`` is that of the frame its order names (a torn read
+    mixes two frames that the writer derived from different orders)."""
+    k = record.order
+    return (record.arbitration_id == k % 2048 and record.data == k.to_bytes(8, "little")
+            and record.tag == 7 and record.enqueued_s == record.start_s == 1.0 + k * 1e-3
+            and record.start_s < record.end_s < record.idle_s)
+
+
+def test_a_lock_free_reader_racing_a_writer_never_reads_a_torn_record(tmp_path: Path) -> None:
+    import itertools
+    import random
+    import subprocess
+    import sys
+
+    frames = 5 * RING
+    reader = SharedWire("race", BusTiming(1e6), str(tmp_path))
+    writer = subprocess.Popen([sys.executable, "-c", _WRITER, "race", str(tmp_path),
+                               str(frames)])
+    seen: list[int] = []
+    headers = 0
+    lapped = False
+    rng = random.Random(3)
+    try:
+        while True:
+            done = writer.poll() is not None
+            _, _, orders, placed, _, pending = reader._header()
+            assert orders == placed + pending and pending <= 1  # as one writer left it
+            headers += 1
+            got = reader.read_placed()
+            assert all(_consistent(r) for r in got)
+            orders_read = [r.order for r in got]
+            if got:  # one read: consecutive frames
+                assert orders_read == list(range(orders_read[0], orders_read[0] + len(got)))
+            seen += orders_read
+            if done:
+                break
+            if got and not lapped:  # far behind once: the writer laps the reader
+                lapped = True
+                time.sleep(3.0)
+            elif rng.random() < 0.05:
+                time.sleep(rng.random() * 0.02)
+    finally:
+        writer.wait(timeout=120)
+        reader.close()
+    assert writer.returncode == 0
+    assert seen == sorted(set(seen)) and seen[-1] == frames - 1  # in order, up to the last
+    gaps = sum(1 for a, b in itertools.pairwise(seen) if b != a + 1)
+    assert headers > 10 and (gaps > 0 or seen[0] >= RING)  # the reader was lapped
+
+
+def test_readers_take_no_lock_and_a_writer_that_died_at_work_is_recovered(
+        tmp_path: Path) -> None:
+    import fcntl
+    import os
+    import threading
+
+    wire = SharedWire("locks", BusTiming(1e6), str(tmp_path))
+    msg = codec.make_message("SYNC", {"seq": 1})
+    wire.hand_over(tag_code("n"), msg, 1.0)
+    wire.settle(2.0)
+    reader = SharedWire("locks", BusTiming(1e6), str(tmp_path))  # opening takes the lock
+    other = os.open(tmp_path / "wmr-wire-locks", os.O_RDWR)
+    results: list[object] = []
+    try:
+        fcntl.flock(other, fcntl.LOCK_EX)  # a writer at work elsewhere, for ever
+        thread = threading.Thread(target=lambda: results.extend(
+            [reader.read_placed(), reader.look(1.5)]), daemon=True)
+        thread.start()
+        thread.join(timeout=60)
+        assert not thread.is_alive()  # neither waited for the lock
+    finally:
+        fcntl.flock(other, fcntl.LOCK_UN)
+        os.close(other)
+    assert [p.arbitration_id for p in results[0]] == [0x080]  # type: ignore[attr-defined]
+    # a writer that died at work leaves the sequence odd: readers read under the lock,
+    # and the next writer makes it even again
+    wire._map[8] |= 1
+    assert [p.arbitration_id for p in wire.read_placed()] == [0x080]
+    wire.hand_over(tag_code("n"), msg, 3.0)
+    assert not wire._header()[0] & 1
+    wire.settle(4.0)
+    assert [p.start_s for p in wire.read_placed()] == [3.0]
+    reader.close()
+    wire.close()
+
+
+def test_the_shared_wire_places_as_the_lock_step_wire(tmp_path: Path) -> None:
+    """Frames of three nodes handed over in real-time order, the wire settled at random
+    instants in between: the same frames at the same times as drivers.wire's schedule."""
+    import random
+
+    from drivers.wire import Queued, schedule
+
+    rng = random.Random(5)
+    timing = BusTiming(500e3)
+    for trial in range(20):
+        wire = SharedWire(f"same-{trial}", timing, str(tmp_path))
+        queued, t, settled = [], 1.0, False
+        for k in range(60):
+            # several at one instant, but none at the instant the wire was settled at
+            t += rng.choice([1e-6, 20e-6, 150e-6, 600e-6] if settled else
+                            [0.0, 1e-6, 20e-6, 150e-6, 600e-6])
+            settled = False
+            node = rng.randrange(3)
+            msg = can.Message(arbitration_id=0x100 * (node + 1) + rng.randrange(16),
+                              data=bytes(rng.randrange(256) for _ in range(rng.randrange(9))),
+                              is_extended_id=False)
+            queued.append(Queued(f"n{node}", t, msg, k))
+            wire.hand_over(tag_code(f"n{node}"), msg, t)
+            if rng.random() < 0.3:
+                wire.settle(t)  # nothing handed over later comes at or before t
+                settled = True
+        wire.settle(t + 1.0)
+        got = [(p.arbitration_id, p.data, p.start_s, p.end_s, p.idle_s)
+               for p in wire.read_placed()]
+        want = [(f.msg.arbitration_id, bytes(f.msg.data), f.start_s, f.end_s, f.idle_s)
+                for f in schedule(queued, timing=timing)]
+        assert got == want, trial
+        wire.close()
