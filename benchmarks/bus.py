@@ -32,6 +32,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import can
+
 from benchmarks.common import DOCS, free_port, provenance, publish
 from drivers import codec, protocol
 from drivers.bustime import frame_bits, max_stuff_bits, stuffing_extremes, unstuffed_stuffable_bits
@@ -42,8 +44,25 @@ from logs.summary import summarize_run
 
 REPORT = DOCS / "bus.md"
 COST_REPORT = DOCS / "bus-cost.md"
+RT_REPORT = DOCS / "bus-rt.md"
 #: a cost measurement's receive comes this long after the frames' modeled end [s]
 REST_MARGIN_S = 300e-6
+RT_INTRO = (
+    "`wmr-hil run --bus-timing --log-frames` in real time, {rate} Hz, {duration:g} s, "
+    "1 Mbit/s classic, figure-eight, and the same run without the model. Per cycle, from both "
+    "nodes' `/can/frames`: SYNC handed over to the later torque delivered, on the modeled "
+    "wire; the analytic bus time of that chain; each node's compute, from getting its "
+    "frame to handing its first answer over. Issue 27's target: the measured p50 within 30 µs "
+    "of bus time plus computes (*rest* ≤ 30 µs at p50), tracking within 1 mm RMS. Timing "
+    "figures: only on a quiet host.")
+#: part 4's rows: (the key of :func:`_cycle_chain`'s figures, label)
+CHAIN_ROWS = (
+    ("measured", "SYNC handed over → later torque delivered (measured on the wire)"),
+    ("bus", "analytic bus time of the chain (SYNC, IMU + encoders, torques)"),
+    ("plant", "plant compute (got SYNC → first answer handed over)"),
+    ("controller", "controller compute (got last sensor → first torque handed over)"),
+    ("rest", "**rest**: measured − bus − computes (wire waits, frames got late)"),
+)
 #: (label, -b/--fd/--data-bitrate flags, timing)
 BUSES = (
     ("500 kbit/s classic", ["-b", "500000"], BusTiming(500e3)),
@@ -83,7 +102,6 @@ def frame_table() -> str:
 
 
 def _message(can_id: int, data: bytes) -> Any:
-    import can
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
 
 
@@ -314,6 +332,116 @@ def cost_table(cycles: int) -> str:
     return "\n".join(lines)
 
 
+def _cycle_chain(folder: Path, bitrate: float) -> dict[str, list[float]]:
+    """Per cycle of a real-time ``--bus-timing --log-frames`` run, from both nodes'
+    ``/can/frames`` [s]: SYNC handed over to the later torque delivered, the analytic bus
+    time of that chain (SYNC; the IMU and encoders back to back; both torques back to
+    back), the plant's compute (it got SYNC to it handed its first answer over), the
+    controller's (it got the last sensor frame to it handed its first torque over), and
+    what is left: the wire's waits and the lag of the nodes getting frames after their
+    modeled ends."""
+    import numpy as np
+
+    from logs.reader import read_topic_table
+
+    decoder = codec.FrameDecoder()
+    ifs = 3 / bitrate
+    frames: dict[tuple[str, int], dict[int, tuple[float, float, float, float]]] = {}
+    for node in ("plant", "controller"):
+        table = read_topic_table(folder / f"{node}.mcap", "/can/frames")
+        rx = (table["direction"] == "rx") & np.isfinite(table["bus_end_s"])
+        for can_id, data, got, start, end, wait in zip(
+                table["id"][rx], table["data"][rx], table["t"][rx], table["bus_start_s"][rx],
+                table["bus_end_s"][rx], table["bus_wait_s"][rx], strict=True):
+            decoded = decoder.decode(can.Message(arbitration_id=int(can_id),
+                                                 data=bytes.fromhex(str(data)),
+                                                 is_extended_id=False))
+            if decoded is None or "seq" not in decoded[1]:
+                continue
+            seq = int(decoded[1]["seq"])
+            frames.setdefault((decoded[0].name, seq), {})[int(can_id)] = (
+                float(got), float(start), float(end), float(start - wait))
+    out: dict[str, list[float]] = {k: [] for k in ("measured", "bus", "plant", "controller",
+                                                   "rest")}
+    seqs = sorted({seq for name, seq in frames if name == "SYNC"})
+    for seq in seqs:
+        parts = [frames.get((n, seq), {}) for n in
+                 ("SYNC", "IMU", "ENCODER_L", "ENCODER_R", "TORQUE_L", "TORQUE_R")]
+        if not all(parts):
+            continue
+        sync, *sensors = (next(iter(p.values())) for p in parts[:4])
+        torques = [next(iter(p.values())) for p in parts[4:]]
+        sensors.sort(key=lambda f: f[1])
+        torques.sort(key=lambda f: f[1])
+        measured = torques[-1][2] - sync[3]
+        bus = (sync[2] - sync[1]) + sum(e - s + ifs for _, s, e, _ in sensors[:-1]) \
+            + (sensors[-1][2] - sensors[-1][1]) + (torques[0][2] - torques[0][1] + ifs) \
+            + (torques[1][2] - torques[1][1])
+        plant = min(f[3] for f in sensors) - sync[0]
+        controller = min(f[3] for f in torques) - max(f[0] for f in sensors)
+        if plant < 0.0 or controller < 0.0:  # a torque sent at a missed deadline: no chain
+            continue
+        for key, value in (("measured", measured), ("bus", bus), ("plant", plant),
+                           ("controller", controller),
+                           ("rest", measured - bus - plant - controller)):
+            out[key].append(value)
+    return out
+
+
+def rt_table(rate: int, duration: float, config: str | None) -> str:
+    """Part 4 as markdown: a real-time run on the modeled wire (and the same without the
+    model): SYNC to torque received against the analytic bus time and the nodes' measured
+    compute, and the tracking."""
+    import os
+
+    import numpy as np
+
+    timing = BusTiming(1e6)
+    lines = []
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {}
+        for name, flags in (("off", []), ("on", ["--bus-timing", "--log-frames"])):
+            folder = Path(tmp) / name
+            command = [sys.executable, "-m", "wmr_hil", "run", "-i", "udp_multicast",
+                       "--bus-kwargs", f"port={free_port()}", "--rate", str(rate),
+                       "--duration", str(duration), "--trajectory", "figure-eight",
+                       "--out", str(folder), *flags,
+                       *(["--config", config] if config else [])]
+            load = os.getloadavg()[0]
+            result = subprocess.run(command, capture_output=True, text=True, check=False)
+            if result.returncode != 0:
+                return (f"run failed ({name}, load average {load:.1f}): "
+                        + " ".join(result.stderr.strip().splitlines()[-2:]))
+            results[name] = (summarize_run(folder), load,
+                             _cycle_chain(folder, timing.bitrate) if name == "on" else {})
+        chain = results["on"][2]
+
+        def us(key: str, q: float) -> str:
+            return f"{float(np.percentile(chain[key], q)) * 1e6:.0f}" if chain[key] else "—"
+
+        lines += [
+            (f"Load average {results['off'][1]:.1f} (without the model) and "
+             f"{results['on'][1]:.1f} (with it) on {os.cpu_count()} CPUs at the start of "
+             f"each run; {len(chain['measured'])} cycles with the whole chain logged (SYNC, "
+             "sensors and torques, the torques sent after the sensors came)."),
+            "",
+            "| per cycle [µs] | p50 | p99 |", "|---|---|---|"]
+        for key, label in CHAIN_ROWS:
+            bold = "**" if key == "rest" else ""
+            lines.append(f"| {label} | {bold}{us(key, 50)}{bold} | {us(key, 99)} |")
+        lines += ["", ("| run | RMS position [mm] | deadline misses | SYNC→torque received "
+                       "p50 / p99 [µs] |"), "|---|---|---|---|"]
+        for name, label in (("off", "without the model"), ("on", "--bus-timing")):
+            summary = results[name][0]
+            bus = summary["timing"].get("bus") or {}
+            deadlines = summary["timing"].get("deadline_misses", "—")
+            p50, p99 = bus.get("sync_to_torque_p50_us"), bus.get("sync_to_torque_p99_us")
+            lines.append(f"| {label} | {summary['tracking']['rms_position_m'] * 1e3:.2f} | "
+                         f"{deadlines} | "
+                         + (f"{p50:.0f} / {p99:.0f}" if p50 is not None else "—") + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; print (and with ``--write`` store) the tables."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bus", description=__doc__,
@@ -327,8 +455,21 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"part 3 only, written to {COST_REPORT.name}")
     parser.add_argument("--cost-cycles", type=int, default=3000,
                         help="cycles of the cost measurement (3000)")
+    parser.add_argument("--rt-check", action="store_true",
+                        help=f"part 4 only, a real-time run at the last of --rates (1000 Hz) "
+                        f"for --duration, written to {RT_REPORT.name}")
+    parser.add_argument("--rt-config", metavar="TOML",
+                        help="part 4: a run config (e.g. looser watchdogs on a loaded host)")
     parser.add_argument("--write", action="store_true", help=f"also write {REPORT}")
     args = parser.parse_args(argv)
+    if args.rt_check:
+        rate = args.rates[-1]
+        publish(f"# Bus-time model in real time: the SYNC-to-torque chain\n\n{provenance()}; "
+                "`python -m benchmarks.bus " + " ".join(argv if argv is not None else
+                                                         sys.argv[1:])
+                + f"`\n\n{RT_INTRO.format(rate=rate, duration=args.duration)}\n\n"
+                + rt_table(rate, args.duration, args.rt_config) + "\n", RT_REPORT, args.write)
+        return 0
     if args.cost_only:
         publish(f"# Bus-time model: what it costs a node\n\n{provenance()}; `python -m "
                 "benchmarks.bus " + " ".join(argv if argv is not None else sys.argv[1:])

@@ -2,18 +2,22 @@
 
 In real time no node knows when the others will hand frames over, so the arbitration is kept
 in one place every node on the host can reach: a small file in ``/dev/shm`` per bus, mapped
-into each process, behind ``flock``. No extra process: the wire is advanced by whoever looks
-(:meth:`SharedWire.settle`): a node that sends, or that holds a received frame not yet
-delivered, places every pending frame whose arbitration instant has passed. That placement
-is final, since every frame handed over by then is in the file (a sender records its frame
-before it sends the datagram). A receiver holds each datagram until the file says its frame
-is placed and its modeled end has passed (:class:`~drivers.timedbus.TimedBus`), so a node
-never sees a frame before its modeled end of transmission. Times are ``time.perf_counter()``
-seconds (CLOCK_MONOTONIC on Linux: one clock for every process on the host).
+into each process. No extra process: the wire is advanced by whoever looks
+(:meth:`SharedWire.look`): a node that holds a received frame not yet delivered places every
+pending frame whose arbitration instant has passed. That placement is final, since every
+frame handed over by then is in the file (a sender records its frame, with the time read
+under the lock, before it sends the datagram). A receiver holds each datagram until the file
+says its frame is placed and its modeled end has passed (:class:`RealTimeTimedBus`), so a
+node never sees a frame before its modeled end of transmission. Times are
+``time.perf_counter()`` seconds (CLOCK_MONOTONIC on Linux: one clock for every process on
+the host).
 
 The rules are those of :mod:`drivers.wire` (lowest id among the frames pending when the wire
 goes idle; per-node priority order); the state is a fixed layout of :mod:`struct` records:
-a header, the pending frames, and a ring of the frames placed, which receivers read.
+a write sequence, a header, the pending frames, and a ring of the frames placed. Writers (a
+hand-over, a placement) hold ``flock``; readers take no lock (a seqlock on the header, a
+cursor into the ring), so a look at a wire where nothing changed costs one read of the write
+sequence.
 """
 
 from __future__ import annotations
@@ -341,11 +345,12 @@ class RealTimeTimedBus(CountingBusWrapper):
 
     :param inner: the node's bus (host-local udp_multicast: frames carry their sender's tag)
     :param wire: the bus's shared wire
-    :param on_record: called with every record read from the wire (the node's figures)
+    :param on_record: called with every record read from the wire, as read (the node's
+        figures; :func:`placed_of` makes it a :class:`Placed`)
     """
 
     def __init__(self, inner: FrameBus, wire: SharedWire,
-                 on_record: Callable[[Placed], None] | None = None) -> None:
+                 on_record: Callable[[Record], None] | None = None) -> None:
         super().__init__(inner)
         self.wire = wire
         self.on_record = on_record
@@ -415,7 +420,7 @@ class RealTimeTimedBus(CountingBusWrapper):
         store = self._records
         for record in records:
             if on_record is not None:
-                on_record(placed_of(record))
+                on_record(record)
                 if record[1] == own:
                     continue
             key = (record[1], record[2], record[8][:record[7]])

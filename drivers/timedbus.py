@@ -561,9 +561,9 @@ def wrap_timed(bus: FrameBus, config: BusTimingConfig | None, *, role: str, peri
 
     def note(record: Any) -> None:
         if figures is not None:
-            figures.add(controller == (record.tag == code), record.arbitration_id,
-                        record.data, record.enqueued_s, record.start_s, record.end_s,
-                        record.idle_s)
+            _, tag, can_id, enqueued, start, end, idle, dlc, data = record
+            figures.add(controller == (tag == code), can_id, data[:dlc], enqueued, start,
+                        end, idle)
 
     timed = RealTimeTimedBus(bus, SharedWire(name, config.timing),
                              on_record=note if figures is not None else None)

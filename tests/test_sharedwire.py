@@ -179,7 +179,8 @@ def test_a_lock_free_reader_racing_a_writer_never_reads_a_torn_record(tmp_path: 
                 break
             if got and not lapped:  # far behind once: the writer laps the reader
                 lapped = True
-                time.sleep(3.0)
+                while reader._header()[3] < seen[-1] + RING + 2 and writer.poll() is None:
+                    time.sleep(0.05)
             elif rng.random() < 0.05:
                 time.sleep(rng.random() * 0.02)
     finally:
@@ -188,7 +189,7 @@ def test_a_lock_free_reader_racing_a_writer_never_reads_a_torn_record(tmp_path: 
     assert writer.returncode == 0
     assert seen == sorted(set(seen)) and seen[-1] == frames - 1  # in order, up to the last
     gaps = sum(1 for a, b in itertools.pairwise(seen) if b != a + 1)
-    assert headers > 10 and (gaps > 0 or seen[0] >= RING)  # the reader was lapped
+    assert headers > 10 and gaps > 0  # the reader was lapped, and went on
 
 
 def test_readers_take_no_lock_and_a_writer_that_died_at_work_is_recovered(
