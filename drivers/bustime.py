@@ -332,9 +332,11 @@ def _wide_tables() -> tuple[array.array, bytes, tuple[struct.Struct, ...]]:
             stuffed.astype(np.uint8).tobytes(), layouts)
 
 
-#: (CRC-15 register, stuffing state, stuff bits) after SOF through DLC, by (id, extended,
-#: remote, length)
-_HEADS: dict[tuple[int, bool, bool, int], tuple[int, int, int]] = {}
+#: :func:`_head_state` by (id, extended, remote, length)
+_HEADS: dict[tuple[int, bool, bool, int], tuple[int, int, int, int, struct.Struct | None]] = {}
+#: :func:`_wide_tables`' CRC and stuffing steps, once built
+_CRC16 = array.array("H")
+_STUFF16 = b""
 
 
 def classic_bit_count(arbitration_id: int, data: bytes | bytearray = b"", *,
@@ -347,43 +349,55 @@ def classic_bit_count(arbitration_id: int, data: bytes | bytearray = b"", *,
 
     :raises ValueError: as :func:`frame_bits`
     """
-    global _CRC15_BYTES
+    global _CRC15_BYTES, _CRC16, _STUFF16
     if remote and data:
         raise ValueError("a remote frame carries no data")
     length = len(data) if not remote else (0 if dlc is None else dlc)
-    key = (arbitration_id, extended, remote, length)
-    head = _HEADS.get(key)
+    head = _HEADS.get((arbitration_id, extended, remote, length))
     if head is None:
-        bits = _head(arbitration_id, extended, remote, False, False, False,
-                     _dlc_code(length, False))
-        state = inserted = 0
-        for bit in bits:
-            entry = _STUFF_PART[1][state << 1 | bit]
-            inserted += entry >> 4
-            state = entry & 15
-        if len(_HEADS) >= _BITS_CACHE_SIZE:
-            _HEADS.clear()
-        head = _HEADS[key] = (crc_bits(bits, CRC15), state, inserted)
+        head = _head_state(arbitration_id, extended, remote, length)
         _CRC15_BYTES = _crc_table_of(CRC15)
-    crc_table, stuff_table, layouts = _wide_tables()
-    crc, state, inserted = head
-    n = 0 if remote else len(data)
-    if n:
-        words = layouts[n].unpack(data)
-        for word in words[:n // 2]:
+        _CRC16, _STUFF16, _ = _wide_tables()
+    crc, state, inserted, bits, layout = head
+    if layout is not None:
+        crc_table, stuff_table = _CRC16, _STUFF16
+        words = layout.unpack(data)
+        for word in words[:length // 2]:
             crc = crc_table[(crc << 1) ^ word]
             entry = stuff_table[state << 16 | word]
             inserted += entry >> 4
             state = entry & 15
-        if n % 2:
+        if length % 2:
             byte = words[-1]
             crc = ((crc << 8) & 0x7FFF) ^ _CRC15_BYTES[((crc >> 7) ^ byte) & 0xFF]
             entry = _STUFF[state << 8 | byte]
             inserted += entry >> 4
             state = entry & 15
     entry = _STUFF[state << 8 | crc >> 7]
-    inserted += (entry >> 4) + (_STUFF_PART[7][(entry & 15) << 7 | (crc & 0x7F)] >> 4)
-    return (39 if extended else 19) + 8 * n + 15 + inserted + _TAIL_BITS + INTERMISSION_BITS
+    return bits + inserted + (entry >> 4) + (
+        _STUFF_PART[7][(entry & 15) << 7 | (crc & 0x7F)] >> 4)
+
+
+def _head_state(arbitration_id: int, extended: bool, remote: bool, length: int
+                ) -> tuple[int, int, int, int, struct.Struct | None]:
+    """:data:`_HEADS`' entry of a frame kind: the CRC-15 register, stuffing state and stuff
+    bits after SOF through DLC, the frame's bits without the other stuff bits, and the
+    layout of its data's words (None: no data)."""
+    bits = _head(arbitration_id, extended, remote, False, False, False,
+                 _dlc_code(length, False))
+    state = inserted = 0
+    for bit in bits:
+        entry = _STUFF_PART[1][state << 1 | bit]
+        inserted += entry >> 4
+        state = entry & 15
+    data = 0 if remote else length
+    if len(_HEADS) >= _BITS_CACHE_SIZE:
+        _HEADS.clear()
+    head = _HEADS[(arbitration_id, extended, remote, length)] = (
+        crc_bits(bits, CRC15), state, inserted,
+        len(bits) + 8 * data + 15 + _TAIL_BITS + INTERMISSION_BITS,
+        _wide_tables()[2][data] if data else None)
+    return head
 
 
 #: recent frames' counts (heartbeats, NMT and many sensor frames repeat)

@@ -201,8 +201,14 @@ class SharedWire:
         before it is sent. Nothing is placed here (a placement depends only on the frames
         pending, so the node that looks next places as this one would have), unless
         :data:`MAX_PENDING` frames are pending."""
-        to_end, to_idle = self.durations(msg)
-        data = msg.data if len(msg.data) <= 8 else bytes(msg.data[:8])
+        data: bytes | bytearray = msg.data
+        if self._classic and not msg.is_fd:  # :meth:`durations`, one call less
+            to_idle = classic_bit_count(msg.arbitration_id, data, extended=msg.is_extended_id,
+                                        remote=msg.is_remote_frame, dlc=msg.dlc) / self._bitrate
+            to_end = to_idle - self._intermission_s
+        else:
+            to_end, to_idle = self.durations(msg)
+            data = bytes(data[:8])
         m = self._map
         fcntl.flock(self._fd, fcntl.LOCK_EX)
         try:
