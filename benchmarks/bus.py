@@ -359,8 +359,9 @@ def _cycle_chain(folder: Path, bitrate: float) -> dict[str, list[float]]:
             if decoded is None or "seq" not in decoded[1]:
                 continue
             seq = int(decoded[1]["seq"])
-            frames.setdefault((decoded[0].name, seq), {})[int(can_id)] = (
-                float(got), float(start), float(end), float(start - wait))
+            # the first of a cycle's frames of a kind (a later one: the stop's zero torque)
+            frames.setdefault((decoded[0].name, seq), {}).setdefault(int(can_id), (
+                float(got), float(start), float(end), float(start - wait)))
     out: dict[str, list[float]] = {k: [] for k in ("measured", "bus", "plant", "controller",
                                                    "rest")}
     seqs = sorted({seq for name, seq in frames if name == "SYNC"})
@@ -410,8 +411,9 @@ def rt_table(rate: int, duration: float, config: str | None) -> str:
             load = os.getloadavg()[0]
             result = subprocess.run(command, capture_output=True, text=True, check=False)
             if result.returncode != 0:
+                errors = [line for line in result.stderr.splitlines() if "error" in line]
                 return (f"run failed ({name}, load average {load:.1f}): "
-                        + " ".join(result.stderr.strip().splitlines()[-2:]))
+                        + " ".join(errors[:2] or result.stderr.strip().splitlines()[-1:]))
             results[name] = (summarize_run(folder), load,
                              _cycle_chain(folder, timing.bitrate) if name == "on" else {})
         chain = results["on"][2]
