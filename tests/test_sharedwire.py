@@ -261,3 +261,18 @@ def test_the_shared_wire_places_as_the_lock_step_wire(tmp_path: Path) -> None:
                 for f in schedule(queued, timing=timing)]
         assert got == want, trial
         wire.close()
+
+
+def test_a_waiting_node_gets_a_1_us_timer_slack() -> None:
+    """A sleep until a modeled end would otherwise wake up to Linux's default 50 us late."""
+    import subprocess
+    import sys
+
+    proc = Path("/proc/self/timerslack_ns")
+    if not proc.exists():
+        pytest.skip("no /proc/<pid>/timerslack_ns on this kernel")
+    script = ("from drivers.sharedwire import tight_timer_slack; "
+              "print(tight_timer_slack(), open('/proc/self/timerslack_ns').read().strip())")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=120, check=True)
+    assert result.stdout.split() == ["True", "1000"]
