@@ -12,8 +12,8 @@ from __future__ import annotations
 import collections
 import math
 import numbers
-from collections.abc import Iterable, Mapping
-from typing import NamedTuple
+from collections.abc import Callable, Iterable, Mapping
+from typing import NamedTuple, cast
 
 import can
 
@@ -60,11 +60,22 @@ class _Field(NamedTuple):
     maximum: float
 
 
+#: a frame's generated encoder: the data bytes of valid ``values``, or None for any other
+#: input (a missing, unknown, non-numeric or out-of-range value), which :func:`_pack` then
+#: handles
+_Packer = Callable[[Mapping[str, float | int]], bytes | None]
+#: a frame's generated decoder: the physical values of the data word, or None when a raw
+#: value is out of its range (which :meth:`FrameDecoder.decode` then rejects)
+_Unpacker = Callable[[int], dict[str, float | int] | None]
+
+
 class _Codec(NamedTuple):
     """A frame compiled for the hot path."""
 
     frame: FrameDef
     fields: tuple[_Field, ...]
+    pack: _Packer
+    unpack: _Unpacker
 
 
 def _compile(frame: FrameDef) -> _Codec:
@@ -91,7 +102,54 @@ def _compile(frame: FrameDef) -> _Codec:
                 maximum=s.maximum,
             )
         )
-    return _Codec(frame, tuple(fields))
+    compiled = tuple(fields)
+    return _Codec(frame, compiled, _packer(frame, compiled), _unpacker(compiled))
+
+
+def _generated(source: str, name: str) -> Callable[..., object]:
+    namespace: dict[str, object] = {}
+    exec(source, {"round": round}, namespace)  # noqa: S102 - our own source, from FRAMES
+    function = namespace[name]
+    assert callable(function)
+    return function
+
+
+def _packer(frame: FrameDef, fields: tuple[_Field, ...]) -> _Packer:
+    """The valid-input path of :func:`_pack` for ``frame``, unrolled with its constants
+    inlined (the same operations on the same values, so the same bytes; a third of the
+    cost of the loop over :class:`_Field`)."""
+    lines = ["def pack(values):", f"    if len(values) != {len(fields)}:", "        return None",
+             "    try:"]
+    lines += [f"        v{i} = values[{f.name!r}]" for i, f in enumerate(fields)]
+    for i, f in enumerate(fields):
+        lines += [f"        if not {f.low!r} <= v{i} <= {f.high!r}:", "            return None",
+                  f"        r{i} = round((v{i} - {f.offset!r}) / {f.scale!r})"]
+    lines += ["    except (KeyError, TypeError):", "        return None"]
+    for i, f in enumerate(fields):
+        lines += [f"    if r{i} > {f.raw_max}:", f"        r{i} = {f.raw_max}",
+                  f"    elif r{i} < {f.raw_min}:", f"        r{i} = {f.raw_min}"]
+    word = " | ".join(f"((r{i} & {f.mask}) << {f.shift})" for i, f in enumerate(fields))
+    lines += [f"    return ({word}).to_bytes({frame.length}, 'little')"]
+    return cast(_Packer, _generated("\n".join(lines), "pack"))
+
+
+def _unpacker(fields: tuple[_Field, ...]) -> _Unpacker:
+    """The loop of :meth:`FrameDecoder.decode` over the fields, unrolled with the constants
+    inlined (the same operations, so the same values); the range check is left out where
+    the field's bits cannot hold a value outside it."""
+    lines = ["def unpack(word):"]
+    for i, f in enumerate(fields):
+        lines += [f"    r{i} = (word >> {f.shift}) & {f.mask}"]
+        if f.sign_bit:
+            lines += [f"    if r{i} & {f.sign_bit}:", f"        r{i} -= {f.mask + 1}"]
+        low, high = (-f.sign_bit, f.sign_bit - 1) if f.sign_bit else (0, f.mask)
+        if f.raw_min > low or f.raw_max < high:
+            lines += [f"    if not {f.raw_min} <= r{i} <= {f.raw_max}:", "        return None"]
+    items = ", ".join(f"{f.name!r}: " + (f"r{i}" if f.is_integer
+                                          else f"r{i} * {f.scale!r} + {f.offset!r}")
+                      for i, f in enumerate(fields))
+    lines += [f"    return {{{items}}}"]
+    return cast(_Unpacker, _generated("\n".join(lines), "unpack"))
 
 
 _CODEC_BY_NAME: dict[str, _Codec] = {f.name: _compile(f) for f in FRAMES}
@@ -134,6 +192,9 @@ def _pack(
     codec: _Codec, values: Mapping[str, float | int], saturate: bool
 ) -> tuple[bytes, list[str]]:
     """Encode ``values`` into the frame's data bytes; see :func:`encode`."""
+    data = codec.pack(values)
+    if data is not None:
+        return data, []
     frame = codec.frame
     clipped: list[str] = []
     word = 0
@@ -320,6 +381,10 @@ class FrameDecoder:
             )
             return None
         word = int.from_bytes(data, "little")
+        decoded = codec.unpack(word)
+        if decoded is not None:
+            self.accepted += 1
+            return frame, decoded
         values: dict[str, float | int] = {}
         for field in codec.fields:
             raw = (word >> field.shift) & field.mask
