@@ -116,8 +116,9 @@ class NodeStateMachine:
     def report(self, *, clear: bool = True) -> tuple[int, int, int]:
         """Return (node id, state, error bits); clear the non-latched bits (read-to-clear)
         unless ``clear`` is false (a look that is not a report: the log's)."""
-        bits = self._latched | self._transient
-        if clear:
+        # mostly no bits at all: the flag operations (Python code in enum) only when needed
+        bits = self._latched | self._transient if self._transient else self._latched
+        if clear and self._transient:
             self._transient = ErrorBits(0)
         return int(self.node), int(self.state), int(bits)
 
@@ -271,7 +272,9 @@ class MotorDrive:
                 self._lag_dt, self._lag_factor = dt, -math.expm1(-dt / lag)
             target = self.torque_Nm + (target - self.torque_Nm) * self._lag_factor
         limit = self.spec.torque_limit_Nm
-        self.torque_Nm = min(limit, max(-limit, target))
+        # min(limit, max(-limit, target)) without the calls (NaN included: -limit)
+        low = target if target > -limit else -limit
+        self.torque_Nm = low if low < limit else limit
         return self.torque_Nm
 
 
@@ -329,7 +332,7 @@ class WheelEncoder:
             delta = floor(meas) - floor(pos)
             pos += kp_h * delta
             vel += ki_h * delta
-            if abs(vel) < snap:
+            if -snap < vel < snap:  # abs(vel) < snap, without the call
                 vel = 0.0
         self._pos_counts, self._vel_counts = pos, vel
 

@@ -153,27 +153,41 @@ class ReducedAppellModel:
         u1, u2 = u[0], u[1]
         x1, y1, th, ph1, ph2, w1, w2 = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
 
-        def acc(w1: float, w2: float) -> tuple[float, float]:
-            v2 = w1 + k * w2
-            t1 = u1 - cv * w1 - cc * tanh(w1 * inv_vc)
-            t2 = u2 - cv * v2 - cc * tanh(v2 * inv_vc)
-            f1 = t1 + t2 + a2r * w2 * w2
-            f2 = k * t2 - a2r * w1 * w2
-            return i11 * f1 + i12 * f2, i12 * f1 + i22 * f2
-
+        # the accelerations of each stage (of :meth:`derivative`, friction included)
+        # written out four times: a nested function's calls were a fifth of the step
         h = 0.5 * dt
         # stage 1
         th1, w1a, w2a = th, w1, w2
-        dw1a, dw2a = acc(w1a, w2a)
+        v2 = w1a + k * w2a
+        t1 = u1 - cv * w1a - cc * tanh(w1a * inv_vc)
+        t2 = u2 - cv * v2 - cc * tanh(v2 * inv_vc)
+        f1 = t1 + t2 + a2r * w2a * w2a
+        f2 = k * t2 - a2r * w1a * w2a
+        dw1a, dw2a = i11 * f1 + i12 * f2, i12 * f1 + i22 * f2
         # stage 2
         th2, w1b, w2b = th + h * w2a, w1 + h * dw1a, w2 + h * dw2a
-        dw1b, dw2b = acc(w1b, w2b)
+        v2 = w1b + k * w2b
+        t1 = u1 - cv * w1b - cc * tanh(w1b * inv_vc)
+        t2 = u2 - cv * v2 - cc * tanh(v2 * inv_vc)
+        f1 = t1 + t2 + a2r * w2b * w2b
+        f2 = k * t2 - a2r * w1b * w2b
+        dw1b, dw2b = i11 * f1 + i12 * f2, i12 * f1 + i22 * f2
         # stage 3
         th3, w1c, w2c = th + h * w2b, w1 + h * dw1b, w2 + h * dw2b
-        dw1c, dw2c = acc(w1c, w2c)
+        v2 = w1c + k * w2c
+        t1 = u1 - cv * w1c - cc * tanh(w1c * inv_vc)
+        t2 = u2 - cv * v2 - cc * tanh(v2 * inv_vc)
+        f1 = t1 + t2 + a2r * w2c * w2c
+        f2 = k * t2 - a2r * w1c * w2c
+        dw1c, dw2c = i11 * f1 + i12 * f2, i12 * f1 + i22 * f2
         # stage 4
         th4, w1d, w2d = th + dt * w2c, w1 + dt * dw1c, w2 + dt * dw2c
-        dw1d, dw2d = acc(w1d, w2d)
+        v2 = w1d + k * w2d
+        t1 = u1 - cv * w1d - cc * tanh(w1d * inv_vc)
+        t2 = u2 - cv * v2 - cc * tanh(v2 * inv_vc)
+        f1 = t1 + t2 + a2r * w2d * w2d
+        f2 = k * t2 - a2r * w1d * w2d
+        dw1d, dw2d = i11 * f1 + i12 * f2, i12 * f1 + i22 * f2
         s = dt / 6.0
         v1a, v1b, v1c, v1d = r * w1a, r * w1b, r * w1c, r * w1d
         dph1 = w1a + 2.0 * w1b + 2.0 * w1c + w1d

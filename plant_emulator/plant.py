@@ -38,7 +38,6 @@ from plant_emulator.dynamics import (
     WheelFriction,
     midpoint_pose,
     phi2_offset,
-    project_phi2,
 )
 from plant_emulator.faults import DeviceFaults
 from plant_emulator.scenarios import Scenario, add_payload
@@ -144,7 +143,8 @@ class Plant:
         u = (left.update(t, dt), right.update(t, dt))
         phi1, phi2 = x[3], x[4]
         x = self._model.rk4_step(t, x, u, dt)
-        project_phi2(x, self._phi2_offset, self._params)
+        # project_phi2 written out: _k is its 2 b / r (the same expression, the same value)
+        x[4] = self._phi2_offset + x[3] + self._k * x[2]
         if t_end is not None:
             self.t = t_end
         else:
