@@ -110,6 +110,10 @@ class MemoryLog:
     def _kept(self, topic: str) -> bool:
         return self._keep is None or topic in self._keep
 
+    def keeps(self, topic: str) -> bool:
+        """As :meth:`logs.writer.LogWriter.keeps`: whether ``topic`` is one kept."""
+        return self._kept(topic)
+
     # -- the LogWriter calls ------------------------------------------------------------
 
     def channel(self, topic: str, schema_name: str | None = None) -> int:
@@ -177,7 +181,13 @@ class MemoryLog:
 
     def write_row(self, row_id: int, log_time_ns: int, values: Sequence[Any]) -> None:
         """As :meth:`logs.writer.LogWriter.write_row`."""
-        self.write_rows(self.row_group([row_id]), log_time_ns, values)
+        rows = self._rows[row_id]
+        if rows is None:
+            return
+        if (self._order and rows.topic in self._order) or len(values) != rows.width:
+            self.write_rows(self.row_group([row_id]), log_time_ns, values)
+        else:  # a row of the only layout of its topic: kept as it is (write_rows' path)
+            rows.add(log_time_ns, values)
 
     def write(self, channel_id: int, log_time_ns: int, message: dict[str, Any]) -> None:
         """As :meth:`logs.writer.LogWriter.write`: a kept topic's message is kept."""

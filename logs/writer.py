@@ -256,6 +256,11 @@ class LogWriter:
         """Whether :meth:`close` has run."""
         return self._closed
 
+    def keeps(self, topic: str) -> bool:
+        """Whether messages of ``topic`` are kept: always, in a file (a node that builds a
+        message only to log it asks, as :class:`logs.memory.MemoryLog` keeps few)."""
+        return True
+
     def channel(self, topic: str, schema_name: str | None = None) -> int:
         """Register ``topic`` (once) and return its channel id.
 

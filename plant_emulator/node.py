@@ -131,6 +131,8 @@ class PlantNode:
         self.frames_by_reason: dict[str, int] = {}
         self._ch_truth = truth_channel(log, plant)
         self._ch_pose = log.channel("/pose/truth", "foxglove.PoseInFrame")
+        #: a summary-only log drops the poses: they are not even built for it
+        self._log_pose = log.keeps("/pose/truth")
         self._ch_drives = log.channel("/drives/state")
         self._ch_reject = log.channel("/bus/rejections")
         self._last_states: list[tuple[int, int, int]] = []
@@ -357,7 +359,7 @@ class PlantNode:
         log_ns = self.log_time_ns(seq)
         truth = self.plant.truth()
         write_truth(self.log, self._ch_truth, log_ns, seq, t, self.plant.t, truth)
-        if seq % POSE_EVERY == 0:
+        if seq % POSE_EVERY == 0 and self._log_pose:
             xm = truth["x1"] + 0.5 * (truth["x2"] - truth["x1"])
             ym = truth["y1"] + 0.5 * (truth["y2"] - truth["y1"])
             self.log.write(self._ch_pose, log_ns, pose_in_frame(log_ns, xm, ym, truth["theta1"]))
