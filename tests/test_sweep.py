@@ -180,3 +180,61 @@ def test_a_runs_command_reproduces_its_figures_exactly(tmp_path: Path) -> None:
             assert row[name] == value, name
         compared += 1
     assert compared > 30
+
+
+#: 4 runs long enough (10 s simulated) for a worker to be killed in the middle of one
+LONG_STUDY = """
+[study]
+name = "long"
+samples = 4
+seed = 3
+
+[run]
+duration_s = 10.0
+
+[vary]
+"pose.dx_m" = { uniform = [-0.3, 0.3] }
+"""
+
+
+def test_the_runs_of_a_killed_worker_are_run_again(tmp_path: Path, dask_cluster: str) -> None:
+    from dask.distributed import Client
+
+    study = tmp_path / "long.toml"
+    study.write_text(LONG_STUDY)
+    out = tmp_path / "results"
+    proc = subprocess.Popen([sys.executable, "-m", "wmr_hil", "sweep", str(study),
+                             "--scheduler", dask_cluster, "--out", str(out)],
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with Client(dask_cluster, timeout="10s") as client:
+            deadline = time.monotonic() + 300
+            running: dict[str, list[str]] = {}
+            while not any(keys for keys in running.values()):
+                assert time.monotonic() < deadline, "no run started"
+                assert proc.poll() is None, proc.communicate()[1]
+                time.sleep(0.2)
+                # a lambda: sent by value, as the workers cannot import the tests
+                running = client.run(lambda dask_worker: [
+                    str(ts.key) for ts in dask_worker.state.executing])
+            victim, keys = next((w, k) for w, k in running.items() if k)
+            pid = client.run(os.getpid, workers=[victim])[victim]
+        time.sleep(1.0)  # inside the run (of seconds), not at its start
+        os.kill(pid, signal.SIGKILL)
+        _, stderr = proc.communicate(timeout=600)
+    finally:
+        stop(proc)
+    assert proc.returncode == 0, stderr
+    rows = {row["run_id"]: row for row in results(out)}
+    assert sorted(rows) == ["d00000-g00", "d00001-g00", "d00002-g00", "d00003-g00"]
+    for row in rows.values():
+        assert row["status"] == "ok", row["reason"]
+        assert row["timing.cycles"] == 10000
+    killed = [key.rsplit("-", 2)[-2] + "-" + key.rsplit("-", 1)[-1] for key in keys]
+    lost = re.search(r"worker \S+ lost while running .*", stderr)
+    assert lost is not None, stderr
+    for run_id in killed:
+        assert rows[run_id]["retries"] >= 1, rows[run_id]
+        assert run_id in lost[0]
+    assert sum(row["retries"] for row in rows.values()) >= len(killed)
+    assert re.search(r"4 runs: 4 ok, 0 not ok, \d+ run again after a lost worker", stderr)

@@ -7,7 +7,8 @@ single-threaded worker process per core by default, or on the cluster of
 (:func:`result_row`), rewritten as results come in; a study started again on the same
 folder skips the runs it has. A run that raises is a row with status ``failed`` and its
 one-line reason, and the study goes on; the runs of a worker that is lost are run again by
-the scheduler (``distributed.scheduler.allowed-failures``). ``--keep-logs all`` writes
+the scheduler (``distributed.scheduler.allowed-failures``), each loss reported on stderr
+and counted in the run's ``retries`` (:class:`Retries`). ``--keep-logs all`` writes
 every run's logs, ``worst:N`` runs the N worst again at the end with logs, into
 ``DIR/logs/<run id>``.
 """
@@ -251,6 +252,42 @@ class Progress:
             print(f"  {self.line()}", file=self.stream, flush=True)
 
 
+class Retries:
+    """The runs a lost worker was running, which the scheduler runs again (up to
+    ``distributed.scheduler.allowed-failures`` times): counted per run, and each loss
+    reported on stderr, from the scheduler's ``remove-worker`` events.
+
+    :param client: the study's Dask client
+    :param runs: the run id of each task key
+    """
+
+    def __init__(self, client: Any, runs: Mapping[str, str], stream: Any = sys.stderr) -> None:
+        #: times each run was lost with its worker (run id -> count)
+        self.counts: dict[str, int] = {}
+        self._runs = runs
+        self._stream = stream
+        client.subscribe_topic("all", self._event)
+
+    def _event(self, event: tuple[float, Any]) -> None:
+        message = event[1]
+        if (not isinstance(message, dict) or message.get("action") != "remove-worker"
+                or message.get("expected")):  # a worker closed on purpose runs nothing
+            return
+        lost = sorted(self._runs[key] for key in message.get("processing-tasks", ())
+                      if key in self._runs)
+        for run_id in lost:
+            self.counts[run_id] = self.counts.get(run_id, 0) + 1
+        if lost:
+            print(f"wmr-hil sweep: worker {message.get('worker')} lost while running "
+                  f"{len(lost)} run(s), run again: {', '.join(lost)}", file=self._stream,
+                  flush=True)
+
+    @property
+    def total(self) -> int:
+        """Runs run again so far (a run lost twice counts twice)."""
+        return sum(self.counts.values())
+
+
 def _client(args: argparse.Namespace) -> Any:
     from dask.distributed import Client, LocalCluster
 
@@ -316,12 +353,14 @@ def sweep(args: argparse.Namespace) -> int:
             print(f"wmr-hil sweep: Dask scheduler {client.scheduler.address}, dashboard "
                   f"{client.dashboard_link}", file=sys.stderr)
             futures = {}
+            keys = {spec.run_id: f"wmr-run-{study.digest}-{spec.run_id}" for spec in todo}
+            retries = Retries(client, {key: run_id for run_id, key in keys.items()})
             for spec in todo:
                 command = commands[spec.run_id]
                 config, robot = run_files(folder, spec)
                 files = {str(p): p.read_text() for p in (config, robot) if p is not None}
                 future = client.submit(execute, command, files, keep == "all",
-                                       key=f"wmr-run-{study.digest}-{spec.run_id}", pure=False)
+                                       key=keys[spec.run_id], pure=False)
                 futures[future] = spec
             for future in as_completed(futures):
                 spec = futures[future]
@@ -333,6 +372,7 @@ def sweep(args: argparse.Namespace) -> int:
                                          f"{str(error).splitlines()[0] if str(error) else ''}"}
                 future.release()
                 row = _row(spec, commands[spec.run_id], figures, shell_command, keep == "all")
+                row["retries"] = retries.counts.get(spec.run_id, 0)
                 results.add(row)
                 progress.update(str(row["status"]))
             if progress.live:
@@ -348,7 +388,9 @@ def sweep(args: argparse.Namespace) -> int:
             cluster.close()
     rows = results.rows
     ok = sum(row["status"] == "ok" for row in rows)
-    print(f"wmr-hil sweep: {len(rows)} runs: {ok} ok, {len(rows) - ok} not ok; "
+    rerun = sum(int(row.get("retries") or 0) for row in rows)
+    again = f", {rerun} run again after a lost worker" if rerun else ""
+    print(f"wmr-hil sweep: {len(rows)} runs: {ok} ok, {len(rows) - ok} not ok{again}; "
           f"{folder / 'results.parquet'}", file=sys.stderr)
     return 0
 
