@@ -10,11 +10,13 @@ run; worker memory flat over a study. Measured here:
   same length for comparison (``--compare``);
 * its profile (cProfile, on the process's CPU time) over ``--profile-duration`` s: the top
   entries by own time;
-* ``wmr-hil sweep`` of ``--runs`` runs of ``--run-duration`` s on a LocalCluster of 1 and
-  of 2 worker processes: simulated seconds per wall second, the parallel efficiency
-  (throughput with 2 / twice that with 1), the per-run scheduling overhead (the study's
-  wall time x workers less the runs' own wall time, per run, as a share of a run) and each
-  worker's resident memory after its first and its last run.
+* ``wmr-hil sweep --scheduler`` of ``--runs`` runs of ``--run-duration`` s on a
+  LocalCluster of 1 and of 2 worker processes started before (its start timed apart):
+  simulated seconds per wall second of the sweep, the parallel efficiency (throughput with
+  2 / twice that with 1), the per-run scheduling overhead (from the scheduler's task
+  stream: the workers' time between their runs' tasks plus the tasks' time outside the
+  runs, per run, as a share of a run) and each worker's resident memory after its first
+  and its last run.
 
 ``python -m benchmarks.sweep --write`` stores the table in docs/benchmarks/sweep.md, with
 the commit, the date and the host's load average (the conditions).
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
+import itertools
 import os
 import pstats
 import subprocess
@@ -105,51 +108,66 @@ def profile(duration: float, top: int = 15) -> str:
 
 
 def study(workers: int, runs: int, duration: float) -> dict[str, Any]:
-    """A study of ``runs`` runs on a LocalCluster of ``workers`` processes."""
+    """A study of ``runs`` runs on a LocalCluster of ``workers`` processes, started first
+    (its start is timed apart: ``startup_s``); the scheduler's task stream gives each run's
+    span on its worker."""
     import pyarrow.parquet as pq
+    from dask.distributed import Client, LocalCluster, get_task_stream
 
     from wmr_hil.sweep import sweep
 
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "bench.toml"
         path.write_text(STUDY.format(runs=runs, duration=duration))
-        args = argparse.Namespace(study=str(path), samples=None, scheduler=None,
-                                  workers=workers, out=str(Path(folder) / "out"),
-                                  keep_logs=None)
         start = time.perf_counter()
-        sweep(args)
-        elapsed = time.perf_counter() - start
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                          silence_logs=40) as cluster, Client(cluster) as client:
+            startup = time.perf_counter() - start
+            args = argparse.Namespace(study=str(path), samples=None,
+                                      scheduler=cluster.scheduler_address, workers=None,
+                                      out=str(Path(folder) / "out"), keep_logs=None)
+            with get_task_stream(client) as stream:
+                start = time.perf_counter()
+                sweep(args)
+                elapsed = time.perf_counter() - start
+            tasks = [task for task in stream.data if str(task["key"]).startswith("wmr-run-")]
         rows = pq.read_table(Path(folder) / "out" / "results.parquet").to_pylist()
-    # the cluster's start and stop are outside the runs: the study's own span is the
-    # sum of the runs' wall time spread over the workers plus the overhead between them
     busy = sum(row["wall_s"] for row in rows)
     memory: dict[str, list[float]] = {}
     for row in rows:
         memory.setdefault(str(row["worker"]), []).append(float(row["worker_rss_mib"]))
     return {"workers": workers, "runs": len(rows), "ok": sum(r["status"] == "ok" for r in rows),
-            "elapsed_s": elapsed, "busy_s": busy, "run_s": busy / len(rows),
-            "sim_per_wall": runs * duration / elapsed,
-            "sim_per_busy": runs * duration / busy, "memory": memory}
+            "startup_s": startup, "elapsed_s": elapsed, "busy_s": busy,
+            "run_s": busy / len(rows), "gaps_s": worker_gaps(tasks), "task_s": sum(
+                ss["stop"] - ss["start"] for task in tasks for ss in task["startstops"]
+                if ss["action"] == "compute"),
+            "sim_per_wall": runs * duration / elapsed, "memory": memory}
 
 
-def scheduling_overhead(result: dict[str, Any], startup_s: float) -> float:
-    """Per-run overhead as a share of a run: (span x workers - busy) / runs / run time; the
-    span is the study's elapsed time less the cluster's start (``startup_s``)."""
-    span = result["elapsed_s"] - startup_s
-    per_run = (span * result["workers"] - result["busy_s"]) / result["runs"]
-    return max(per_run, 0.0) / result["run_s"]
+def worker_gaps(tasks: list[dict[str, Any]]) -> float:
+    """Seconds each worker spent between the end of one run's task and the start of its
+    next (summed over the workers): the scheduler's and the transfers' share."""
+    spans: dict[str, list[tuple[float, float]]] = {}
+    for task in tasks:
+        for ss in task["startstops"]:
+            if ss["action"] == "compute":
+                spans.setdefault(str(task["worker"]), []).append((ss["start"], ss["stop"]))
+    gaps = 0.0
+    for worker_spans in spans.values():
+        worker_spans.sort()
+        gaps += sum(max(0.0, nxt[0] - prev[1])
+                    for prev, nxt in itertools.pairwise(worker_spans))
+    return gaps
 
 
-def cluster_startup(workers: int) -> float:
-    """Seconds to start and stop a LocalCluster of ``workers`` (outside any run)."""
-    from dask.distributed import Client, LocalCluster
-
-    start = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0", silence_logs=40) as cluster, \
-            Client(cluster) as client:
-        client.run(lambda: __import__("wmr_hil.engine"))  # what a worker's first run imports
-    return time.perf_counter() - start
+def scheduling_overhead(result: dict[str, Any]) -> float:
+    """Per-run overhead as a share of a run: the workers' time between runs (the gaps
+    between their tasks) and inside a task but outside its run (the task's compute time
+    less the run's own ``wall_s``: the first run's imports, the collection and the
+    memory figure after each), per run, over the mean run time."""
+    outside = result["gaps_s"] + max(0.0, result["task_s"] - result["busy_s"])
+    return outside / result["runs"] / result["run_s"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -172,7 +190,6 @@ def main(argv: list[str] | None = None) -> int:
     engine = engine_run(args.duration)
     two = two_process_run(args.duration) if args.compare else None
     top = profile(args.profile_duration)
-    startups = {w: cluster_startup(w) for w in (1, 2)}
     one = study(1, args.runs, args.run_duration)
     both = study(2, args.runs, args.run_duration)
     load_after = os.getloadavg()
@@ -202,11 +219,11 @@ def main(argv: list[str] | None = None) -> int:
               "last run [MiB] |"), "|---:|---:|---:|---:|---:|---:|---:|---|"]
     for result in (one, both):
         workers = result["workers"]
-        overhead = scheduling_overhead(result, startups[workers])
+        overhead = scheduling_overhead(result)
         rss = "; ".join(f"{values[0]:.0f} -> {values[-1]:.0f}"
                         for values in result["memory"].values())
         lines.append(f"| {workers} | {result['runs']} ({result['ok']}) | "
-                     f"{result['elapsed_s']:.1f} | {startups[workers]:.1f} | "
+                     f"{result['elapsed_s']:.1f} | {result['startup_s']:.1f} | "
                      f"{result['sim_per_wall']:.2f} | {result['sim_per_wall'] / workers:.2f} | "
                      f"{100 * overhead:.1f} % | {rss} |")
     lines += ["", f"Parallel efficiency 1 -> 2 workers: **{100 * efficiency:.0f} %**.", "",

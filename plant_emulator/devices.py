@@ -272,9 +272,10 @@ class MotorDrive:
                 self._lag_dt, self._lag_factor = dt, -math.expm1(-dt / lag)
             target = self.torque_Nm + (target - self.torque_Nm) * self._lag_factor
         limit = self.spec.torque_limit_Nm
-        # min(limit, max(-limit, target)) without the calls (NaN included: -limit)
-        low = target if target > -limit else -limit
-        self.torque_Nm = low if low < limit else limit
+        # min(limit, max(-limit, target)) without the calls, in the substep loop (NaN
+        # included: -limit)
+        low = target if target > -limit else -limit  # noqa: FURB136
+        self.torque_Nm = low if low < limit else limit  # noqa: FURB136
         return self.torque_Nm
 
 
