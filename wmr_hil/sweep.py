@@ -266,7 +266,13 @@ class Retries:
         self.counts: dict[str, int] = {}
         self._runs = runs
         self._stream = stream
+        self._client = client
         client.subscribe_topic("all", self._event)
+
+    def close(self) -> None:
+        """Unsubscribe (before the client closes: else the scheduler fails to send the
+        client's own removal, with a traceback on stderr)."""
+        self._client.unsubscribe_topic("all")
 
     def _event(self, event: tuple[float, Any]) -> None:
         message = event[1]
@@ -345,6 +351,7 @@ def sweep(args: argparse.Namespace) -> int:
           f"already); results in {folder / 'results.parquet'}", file=sys.stderr)
     commands = {spec.run_id: run_command(study, spec, folder) for spec in study.runs}
     progress = Progress(len(study.runs), len(done))
+    retries: Retries | None = None
     try:
         if todo:
             from dask.distributed import as_completed
@@ -382,6 +389,8 @@ def sweep(args: argparse.Namespace) -> int:
             _keep_worst(client, results, worst)
             results.write()
     finally:
+        if retries is not None:
+            retries.close()
         if client is not None:
             client.close()
         if cluster is not None:
