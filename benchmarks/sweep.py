@@ -15,7 +15,8 @@ run; worker memory flat over a study. Measured here:
   simulated seconds per wall second of the sweep, the parallel efficiency (throughput with
   2 / twice that with 1), the per-run scheduling overhead (from the scheduler's task
   stream: the workers' time between their runs' tasks plus the tasks' time outside the
-  runs, per run, as a share of a run) and each worker's resident memory after its first
+  runs, per run, as a share of a run; each worker's first task, which imports the engine,
+  apart: once per worker, not per run) and each worker's resident memory after its first
   and its last run.
 
 ``python -m benchmarks.sweep --write`` stores the table in docs/benchmarks/sweep.md, with
@@ -139,35 +140,41 @@ def study(workers: int, runs: int, duration: float) -> dict[str, Any]:
         memory.setdefault(str(row["worker"]), []).append(float(row["worker_rss_mib"]))
     return {"workers": workers, "runs": len(rows), "ok": sum(r["status"] == "ok" for r in rows),
             "startup_s": startup, "elapsed_s": elapsed, "busy_s": busy,
-            "run_s": busy / len(rows), "gaps_s": worker_gaps(tasks), "task_s": sum(
-                ss["stop"] - ss["start"] for task in tasks for ss in task["startstops"]
-                if ss["action"] == "compute"),
+            "run_s": busy / len(rows), **task_figures(tasks, rows),
             "sim_per_wall": runs * duration / elapsed, "memory": memory}
 
 
-def worker_gaps(tasks: list[dict[str, Any]]) -> float:
-    """Seconds each worker spent between the end of one run's task and the start of its
-    next (summed over the workers): the scheduler's and the transfers' share."""
-    spans: dict[str, list[tuple[float, float]]] = {}
+def task_figures(tasks: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, float]:
+    """From the task stream, summed over the workers: ``gaps_s``, the time between the end
+    of one run's task and the start of the worker's next (the scheduler's and the
+    transfers' share); ``outside_s``, the time in a task outside its run (its compute time
+    less the row's ``wall_s``: the collection and the memory figure after a run) but for
+    each worker's first task; ``first_s``, that of the first tasks (their imports too)."""
+    wall = {str(row["run_id"]): float(row["wall_s"]) for row in rows}
+    spans: dict[str, list[tuple[float, float, str]]] = {}
     for task in tasks:
+        run_id = "-".join(str(task["key"]).rsplit("-", 2)[-2:])
         for ss in task["startstops"]:
             if ss["action"] == "compute":
-                spans.setdefault(str(task["worker"]), []).append((ss["start"], ss["stop"]))
-    gaps = 0.0
+                spans.setdefault(str(task["worker"]), []).append(
+                    (ss["start"], ss["stop"], run_id))
+    gaps = outside = first = 0.0
     for worker_spans in spans.values():
         worker_spans.sort()
         gaps += sum(max(0.0, nxt[0] - prev[1])
                     for prev, nxt in itertools.pairwise(worker_spans))
-    return gaps
+        extra = [max(0.0, stop - begin - wall.get(run_id, 0.0))
+                 for begin, stop, run_id in worker_spans]
+        first += extra[0]
+        outside += sum(extra[1:])
+    return {"gaps_s": gaps, "outside_s": outside, "first_s": first}
 
 
 def scheduling_overhead(result: dict[str, Any]) -> float:
-    """Per-run overhead as a share of a run: the workers' time between runs (the gaps
-    between their tasks) and inside a task but outside its run (the task's compute time
-    less the run's own ``wall_s``: the first run's imports, the collection and the
-    memory figure after each), per run, over the mean run time."""
-    outside = result["gaps_s"] + max(0.0, result["task_s"] - result["busy_s"])
-    return outside / result["runs"] / result["run_s"]
+    """Per-run overhead as a share of a run: the workers' time between runs and in a task
+    outside its run (:func:`task_figures`; a worker's first task's imports apart, once per
+    worker), per run, over the mean run time."""
+    return (result["gaps_s"] + result["outside_s"]) / result["runs"] / result["run_s"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -215,8 +222,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{two:.1f} s wall, {args.duration / two:.2f} simulated s per wall s."), ""]
     lines += ["## Studies on a LocalCluster", "",
               ("| workers | runs (ok) | elapsed [s] | cluster start [s] | simulated s per "
-              "wall s | per worker | scheduling overhead per run | worker RSS first -> "
-              "last run [MiB] |"), "|---:|---:|---:|---:|---:|---:|---:|---|"]
+              "wall s | per worker | scheduling overhead per run | first run's imports "
+              "per worker [s] | worker RSS first -> last run [MiB] |"),
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for result in (one, both):
         workers = result["workers"]
         overhead = scheduling_overhead(result)
@@ -225,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {workers} | {result['runs']} ({result['ok']}) | "
                      f"{result['elapsed_s']:.1f} | {result['startup_s']:.1f} | "
                      f"{result['sim_per_wall']:.2f} | {result['sim_per_wall'] / workers:.2f} | "
-                     f"{100 * overhead:.1f} % | {rss} |")
+                     f"{100 * overhead:.1f} % | {result['first_s'] / workers:.1f} | {rss} |")
     lines += ["", f"Parallel efficiency 1 -> 2 workers: **{100 * efficiency:.0f} %**.", "",
               (f"## Profile of a {args.profile_duration:g} s in-process run (top entries by "
               "own time)"), "", top, ""]
