@@ -10,11 +10,14 @@ run; worker memory flat over a study. Measured here:
   same length for comparison (``--compare``);
 * its profile (cProfile, on the process's CPU time) over ``--profile-duration`` s: the top
   entries by own time;
-* ``wmr-hil sweep`` of ``--runs`` runs of ``--run-duration`` s on a LocalCluster of 1 and
-  of 2 worker processes: simulated seconds per wall second, the parallel efficiency
-  (throughput with 2 / twice that with 1), the per-run scheduling overhead (the study's
-  wall time x workers less the runs' own wall time, per run, as a share of a run) and each
-  worker's resident memory after its first and its last run.
+* ``wmr-hil sweep --scheduler`` of ``--runs`` runs of ``--run-duration`` s on a
+  LocalCluster of 1 and of 2 worker processes started before (its start timed apart):
+  simulated seconds per wall second of the sweep, the parallel efficiency (throughput with
+  2 / twice that with 1), the per-run scheduling overhead (from the scheduler's task
+  stream: the workers' time between their runs' tasks plus the tasks' time outside the
+  runs, per run, as a share of a run; each worker's first task, which imports the engine,
+  apart: once per worker, not per run) and each worker's resident memory after its first
+  and its last run.
 
 ``python -m benchmarks.sweep --write`` stores the table in docs/benchmarks/sweep.md, with
 the commit, the date and the host's load average (the conditions).
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
+import itertools
 import os
 import pstats
 import subprocess
@@ -105,51 +109,72 @@ def profile(duration: float, top: int = 15) -> str:
 
 
 def study(workers: int, runs: int, duration: float) -> dict[str, Any]:
-    """A study of ``runs`` runs on a LocalCluster of ``workers`` processes."""
+    """A study of ``runs`` runs on a LocalCluster of ``workers`` processes, started first
+    (its start is timed apart: ``startup_s``); the scheduler's task stream gives each run's
+    span on its worker."""
     import pyarrow.parquet as pq
+    from dask.distributed import Client, LocalCluster, get_task_stream
 
     from wmr_hil.sweep import sweep
 
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "bench.toml"
         path.write_text(STUDY.format(runs=runs, duration=duration))
-        args = argparse.Namespace(study=str(path), samples=None, scheduler=None,
-                                  workers=workers, out=str(Path(folder) / "out"),
-                                  keep_logs=None)
         start = time.perf_counter()
-        sweep(args)
-        elapsed = time.perf_counter() - start
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                          silence_logs=40) as cluster, Client(cluster) as client:
+            startup = time.perf_counter() - start
+            args = argparse.Namespace(study=str(path), samples=None,
+                                      scheduler=cluster.scheduler_address, workers=None,
+                                      out=str(Path(folder) / "out"), keep_logs=None)
+            with get_task_stream(client) as stream:
+                start = time.perf_counter()
+                sweep(args)
+                elapsed = time.perf_counter() - start
+            tasks = [task for task in stream.data if str(task["key"]).startswith("wmr-run-")]
         rows = pq.read_table(Path(folder) / "out" / "results.parquet").to_pylist()
-    # the cluster's start and stop are outside the runs: the study's own span is the
-    # sum of the runs' wall time spread over the workers plus the overhead between them
     busy = sum(row["wall_s"] for row in rows)
     memory: dict[str, list[float]] = {}
     for row in rows:
         memory.setdefault(str(row["worker"]), []).append(float(row["worker_rss_mib"]))
     return {"workers": workers, "runs": len(rows), "ok": sum(r["status"] == "ok" for r in rows),
-            "elapsed_s": elapsed, "busy_s": busy, "run_s": busy / len(rows),
-            "sim_per_wall": runs * duration / elapsed,
-            "sim_per_busy": runs * duration / busy, "memory": memory}
+            "startup_s": startup, "elapsed_s": elapsed, "busy_s": busy,
+            "run_s": busy / len(rows), **task_figures(tasks, rows),
+            "sim_per_wall": runs * duration / elapsed, "memory": memory}
 
 
-def scheduling_overhead(result: dict[str, Any], startup_s: float) -> float:
-    """Per-run overhead as a share of a run: (span x workers - busy) / runs / run time; the
-    span is the study's elapsed time less the cluster's start (``startup_s``)."""
-    span = result["elapsed_s"] - startup_s
-    per_run = (span * result["workers"] - result["busy_s"]) / result["runs"]
-    return max(per_run, 0.0) / result["run_s"]
+def task_figures(tasks: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, float]:
+    """From the task stream, summed over the workers: ``gaps_s``, the time between the end
+    of one run's task and the start of the worker's next (the scheduler's and the
+    transfers' share); ``outside_s``, the time in a task outside its run (its compute time
+    less the row's ``wall_s``: the collection and the memory figure after a run) but for
+    each worker's first task; ``first_s``, that of the first tasks (their imports too)."""
+    wall = {str(row["run_id"]): float(row["wall_s"]) for row in rows}
+    spans: dict[str, list[tuple[float, float, str]]] = {}
+    for task in tasks:
+        run_id = "-".join(str(task["key"]).rsplit("-", 2)[-2:])
+        for ss in task["startstops"]:
+            if ss["action"] == "compute":
+                spans.setdefault(str(task["worker"]), []).append(
+                    (ss["start"], ss["stop"], run_id))
+    gaps = outside = first = 0.0
+    for worker_spans in spans.values():
+        worker_spans.sort()
+        gaps += sum(max(0.0, nxt[0] - prev[1])
+                    for prev, nxt in itertools.pairwise(worker_spans))
+        extra = [max(0.0, stop - begin - wall.get(run_id, 0.0))
+                 for begin, stop, run_id in worker_spans]
+        first += extra[0]
+        outside += sum(extra[1:])
+    return {"gaps_s": gaps, "outside_s": outside, "first_s": first}
 
 
-def cluster_startup(workers: int) -> float:
-    """Seconds to start and stop a LocalCluster of ``workers`` (outside any run)."""
-    from dask.distributed import Client, LocalCluster
-
-    start = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0", silence_logs=40) as cluster, \
-            Client(cluster) as client:
-        client.run(lambda: __import__("wmr_hil.engine"))  # what a worker's first run imports
-    return time.perf_counter() - start
+def scheduling_overhead(result: dict[str, Any]) -> float:
+    """Per-run overhead as a share of a run: the workers' time between runs and in a task
+    outside its run (:func:`task_figures`; a worker's first task's imports apart, once per
+    worker), per run, over the mean run time."""
+    return (result["gaps_s"] + result["outside_s"]) / result["runs"] / result["run_s"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -172,7 +197,6 @@ def main(argv: list[str] | None = None) -> int:
     engine = engine_run(args.duration)
     two = two_process_run(args.duration) if args.compare else None
     top = profile(args.profile_duration)
-    startups = {w: cluster_startup(w) for w in (1, 2)}
     one = study(1, args.runs, args.run_duration)
     both = study(2, args.runs, args.run_duration)
     load_after = os.getloadavg()
@@ -198,17 +222,18 @@ def main(argv: list[str] | None = None) -> int:
                   f"{two:.1f} s wall, {args.duration / two:.2f} simulated s per wall s."), ""]
     lines += ["## Studies on a LocalCluster", "",
               ("| workers | runs (ok) | elapsed [s] | cluster start [s] | simulated s per "
-              "wall s | per worker | scheduling overhead per run | worker RSS first -> "
-              "last run [MiB] |"), "|---:|---:|---:|---:|---:|---:|---:|---|"]
+              "wall s | per worker | scheduling overhead per run | first run's imports "
+              "per worker [s] | worker RSS first -> last run [MiB] |"),
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for result in (one, both):
         workers = result["workers"]
-        overhead = scheduling_overhead(result, startups[workers])
+        overhead = scheduling_overhead(result)
         rss = "; ".join(f"{values[0]:.0f} -> {values[-1]:.0f}"
                         for values in result["memory"].values())
         lines.append(f"| {workers} | {result['runs']} ({result['ok']}) | "
-                     f"{result['elapsed_s']:.1f} | {startups[workers]:.1f} | "
+                     f"{result['elapsed_s']:.1f} | {result['startup_s']:.1f} | "
                      f"{result['sim_per_wall']:.2f} | {result['sim_per_wall'] / workers:.2f} | "
-                     f"{100 * overhead:.1f} % | {rss} |")
+                     f"{100 * overhead:.1f} % | {result['first_s'] / workers:.1f} | {rss} |")
     lines += ["", f"Parallel efficiency 1 -> 2 workers: **{100 * efficiency:.0f} %**.", "",
               (f"## Profile of a {args.profile_duration:g} s in-process run (top entries by "
               "own time)"), "", top, ""]
