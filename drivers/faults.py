@@ -26,6 +26,15 @@ Grammar of ``--faults`` (items separated by commas, no spaces)::
     ids=ID+ID...    restrict the bus faults to these frames (names like ENCODER_L or
                     identifiers like 0x181); default: the periodic frames of the node
 
+    wire keys (the modeled wire of --bus-timing; without ROLE: both nodes, but rogue)
+    error_frames=P  each transmission attempt of a selected frame is destroyed with
+                    probability P: an error frame, then the frame re-arbitrates
+    error_bit=AT    where the error hits: crc (after the ACK delimiter, default), end (the
+                    last EOF bit, the worst case), random (seeded), or a bit number N
+    bus_off=WHEN    every attempt of the node's frames fails: its TEC climbs to bus-off
+    rogue=ID[:PERIOD]@WHEN   a node not of the rig sends frame ID (8 bytes) every PERIOD,
+                    or back to back without one
+
     device keys (the plant's devices; ROLE may be omitted or "plant")
     frozen_encoder=WHEEL@WHEN   the encoder repeats its last output (WHEEL: left, right)
     frozen_gyro=WHEN            the gyro repeats its last output
@@ -76,6 +85,8 @@ __all__ = [
     "ROLES",
     "BusFaults",
     "FaultConfig",
+    "Rogue",
+    "WireFaults",
     "FaultyBus",
     "load_faults",
     "parse_time",
@@ -97,6 +108,9 @@ GLITCH_PROB = 0.05
 BARRIER_TAG = "wmr-lockstep-barrier"
 
 _BUS_KEYS = ("drop", "burst", "delay", "jitter", "duplicate", "reorder", "corrupt", "ids")
+#: faults of the modeled wire (``--bus-timing``); ``rogue`` is the bus's, not a role's
+_WIRE_KEYS = ("error_frames", "error_bit", "bus_off")
+_ERROR_BITS = ("crc", "end", "random")
 _WHEELS = ("left", "right")
 _TIME = re.compile(r"^([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)(us|ms|s)$")
 _TIME_SCALE = {"us": 1e-6, "ms": 1e-3, "s": 1.0}
@@ -153,6 +167,62 @@ class BusFaults:
 
 
 @dataclass(frozen=True)
+class Rogue:
+    """A node that is not part of the rig, flooding the modeled wire (``rogue=``)."""
+
+    #: its frames' 11-bit identifier
+    frame_id: int
+    #: hand-over period [s]; None: back to back (the next as soon as one is delivered)
+    period_s: float | None
+    #: window [s] on the model's clock (duration ``math.inf``: to the end)
+    start_s: float
+    duration_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """For run.json."""
+        return {"id": f"0x{self.frame_id:03x}", "period_s": self.period_s,
+                "start_s": self.start_s, "duration_s": _json_duration(self.duration_s)}
+
+
+@dataclass(frozen=True)
+class WireFaults:
+    """Faults of the modeled wire (``--bus-timing``), per sending role, and a rogue node.
+
+    :mod:`drivers.wirefaults` emulates them; docs/faults.md gives their behaviour.
+    """
+
+    #: probability that one transmission attempt of a selected frame is destroyed [-]
+    error_frames: Mapping[str, float] = field(default_factory=dict)
+    #: where the error hits: "crc", "end", "random" or a bit number (SOF = bit 0)
+    error_bit: Mapping[str, str | int] = field(default_factory=dict)
+    #: windows (start [s], duration [s]) in which every attempt of the node's frames fails
+    bus_off: Mapping[str, tuple[tuple[float, float], ...]] = field(default_factory=dict)
+    #: the frames the errors select, per role (None: the periodic ones, as ``ids``)
+    ids: Mapping[str, frozenset[int] | None] = field(default_factory=dict)
+    rogue: Rogue | None = None
+
+    @property
+    def active(self) -> bool:
+        """Whether any wire fault is on."""
+        return (any(self.error_frames.values()) or any(self.bus_off.values())
+                or self.rogue is not None)
+
+    def selects(self, role: str, frame_id: int) -> bool:
+        """Whether ``error_frames`` of ``role`` applies to ``frame_id``."""
+        ids = self.ids.get(role)
+        return frame_id in (_PERIODIC if ids is None else ids)
+
+    def to_dict(self) -> dict[str, Any]:
+        """For run.json."""
+        return {"error_frames": {r: p for r, p in self.error_frames.items() if p},
+                "error_bit": {r: b for r, b in self.error_bit.items()
+                              if self.error_frames.get(r) or self.bus_off.get(r)},
+                "bus_off": {r: [{"start_s": s, "duration_s": _json_duration(d)} for s, d in w]
+                            for r, w in self.bus_off.items() if w},
+                "rogue": None if self.rogue is None else self.rogue.to_dict()}
+
+
+@dataclass(frozen=True)
 class FaultConfig:
     """Faults of one run: bus faults per sending role and the plant's device faults.
 
@@ -166,11 +236,14 @@ class FaultConfig:
         default_factory=lambda: {role: BusFaults() for role in ROLES})
     #: device faults by key
     devices: Mapping[str, tuple[Mapping[str, Any], ...]] = field(default_factory=dict)
+    #: faults of the modeled wire (``--bus-timing``)
+    wire: WireFaults = field(default_factory=WireFaults)
 
     @property
     def active(self) -> bool:
         """Whether any fault is configured."""
-        return bool(self.devices) or any(b.active for b in self.bus.values())
+        return (bool(self.devices) or any(b.active for b in self.bus.values())
+                or self.wire.active)
 
     def dead_drives(self) -> list[tuple[str, float]]:
         """Return ``(wheel, from [s])`` of every ``dead_drive`` fault."""
@@ -180,7 +253,8 @@ class FaultConfig:
         """Return the configuration for run.json."""
         return {"bus": {role: b.to_dict() for role, b in self.bus.items() if b.active},
                 "devices": {k: [{**s, "duration_s": _json_duration(s["duration_s"])}
-                                for s in v] for k, v in self.devices.items()}}
+                                for s in v] for k, v in self.devices.items()},
+                **({"wire": self.wire.to_dict()} if self.wire.active else {})}
 
 
 def _json_duration(duration_s: float) -> float | None:
@@ -355,7 +429,9 @@ def load_faults(spec: str | None, table: Mapping[str, Any] | None) -> FaultConfi
     common: dict[str, Any] = {}
     per_role: dict[str, dict[str, Any]] = {role: {} for role in ROLES}
     devices: dict[str, list[dict[str, Any]]] = {}
-    known = ", ".join((*_BUS_KEYS, *DEVICE_KEYS, *ROLES))
+    wire_common: dict[str, Any] = {}
+    wire_role: dict[str, dict[str, Any]] = {role: {} for role in ROLES}
+    known = ", ".join((*_BUS_KEYS, *_WIRE_KEYS, "rogue", *DEVICE_KEYS, *ROLES))
 
     def take(key: str, value: Any, role: str | None) -> None:
         where = f"{role}." if role else ""
@@ -367,6 +443,13 @@ def load_faults(spec: str | None, table: Mapping[str, Any] | None) -> FaultConfi
             devices.setdefault(key, []).extend(_schedule(key, v) for v in items)
         elif key in _BUS_KEYS:
             (per_role[role] if role else common)[key] = value
+        elif key in _WIRE_KEYS:
+            (wire_role[role] if role else wire_common)[key] = value
+        elif key == "rogue" and role is None:
+            wire_common[key] = value
+        elif key == "rogue":
+            raise ConfigError(f'fault "{role}.rogue": a rogue node is the bus\'s, not a '
+                              f'role\'s; write "rogue"')
         else:
             raise ConfigError(f"unknown fault {_quoted(where + key)} (known: {known})")
 
@@ -386,7 +469,68 @@ def load_faults(spec: str | None, table: Mapping[str, Any] | None) -> FaultConfi
     _bus_faults(common, "")  # name a bad common value without a role
     bus = {role: _bus_faults({**common, **per_role[role]}, f"{role}.")
            for role in ROLES}
-    return FaultConfig(bus, {k: tuple(v) for k, v in devices.items()})
+    wire = _wire_faults(wire_common, wire_role, bus)
+    return FaultConfig(bus, {k: tuple(v) for k, v in devices.items()}, wire)
+
+
+def _window(value: Any, key: str) -> tuple[float, float]:
+    """``START[:DURATION]`` [s]; no duration: to the end (``math.inf``)."""
+    start_text, _, duration_text = str(value).strip().partition(":")
+    start = parse_time(start_text, key)
+    duration = parse_time(duration_text, key) if duration_text else math.inf
+    if duration_text and not duration > 0.0:
+        raise ConfigError(f'expected fault "{key}" to last longer than 0 s, but got {value!r}')
+    return start, duration
+
+
+def _error_bit(value: Any, key: str) -> str | int:
+    text = str(value).strip().lower()
+    if text in _ERROR_BITS:
+        return text
+    try:
+        bit = int(text, 10)
+    except ValueError:
+        bit = 0
+    if bit < 1 or isinstance(value, bool):
+        raise ConfigError(f'expected fault "{key}" to be crc, end, random or a bit number '
+                          f">= 1 (SOF is bit 0), but got {value!r}")
+    return bit
+
+
+def _rogue(value: Any) -> Rogue:
+    """``ID[:PERIOD]@START[:DURATION]``."""
+    text = str(value).strip()
+    head, at, when = text.partition("@")
+    if not at:
+        raise ConfigError(f'expected fault "rogue" as ID[:PERIOD]@START[:DURATION] (e.g. '
+                          f"0x050:200us@2s:1s), but got {value!r}")
+    id_text, _, period_text = head.partition(":")
+    frame_id = _frame_id(id_text, "rogue")
+    period = parse_time(period_text, "rogue") if period_text else None
+    if period is not None and not period > 0.0:
+        raise ConfigError(f'expected fault "rogue" period > 0, but got {period_text!r}')
+    start, duration = _window(when, "rogue")
+    return Rogue(frame_id, period, start, duration)
+
+
+def _wire_faults(common: Mapping[str, Any], per_role: Mapping[str, Mapping[str, Any]],
+                 bus: Mapping[str, BusFaults]) -> WireFaults:
+    """Build :class:`WireFaults` from the wire keys (role keys override common ones)."""
+    errors: dict[str, float] = {}
+    where: dict[str, str | int] = {}
+    off: dict[str, tuple[tuple[float, float], ...]] = {}
+    for role in ROLES:
+        values = {k: v for k, v in common.items() if k != "rogue"} | dict(per_role[role])
+        name = f"{role}." if role in per_role and per_role[role] else ""
+        if "error_frames" in values:
+            errors[role] = _probability(values["error_frames"], f"{name}error_frames")
+        where[role] = _error_bit(values.get("error_bit", "crc"), f"{name}error_bit")
+        if "bus_off" in values:
+            items = values["bus_off"]
+            items = items if isinstance(items, (list, tuple)) else [items]
+            off[role] = tuple(_window(v, f"{name}bus_off") for v in items)
+    rogue = _rogue(common["rogue"]) if "rogue" in common else None
+    return WireFaults(errors, where, off, {role: bus[role].ids for role in ROLES}, rogue)
 
 
 # --- the faulty bus ------------------------------------------------------------------------

@@ -30,11 +30,14 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import can
 
 from drivers.bustime import DEFAULT_BITRATE, FrameBits, frame_bits, frame_bits_of
+
+if TYPE_CHECKING:
+    from drivers.wirefaults import WireFaultModel
 
 __all__ = ["BusTiming", "Queued", "Wire", "WireFrame", "schedule"]
 
@@ -130,6 +133,8 @@ class Wire:
     pending: list[Queued] = field(default_factory=list)
     #: frames placed so far
     placed_count: int = 0
+    #: bus-level faults (:mod:`drivers.wirefaults`), or None: a wire without errors
+    faults: WireFaultModel | None = None
     #: each node's frames handed over so far (the next one's order)
     _orders: dict[str, int] = field(default_factory=dict)
 
@@ -155,28 +160,61 @@ class Wire:
         return list(ready.values())
 
     def next_arbitration_s(self) -> float:
-        """When the next frame starts, given what is pending now (inf: nothing pending)."""
-        if not self.pending:
-            return math.inf
-        return max(self.idle_s, min(q.enqueued_s for q in self.pending))
+        """When the next frame starts, given what is pending now (inf: nothing pending).
+
+        With faults: a node may start only when its confinement lets it (suspend
+        transmission, bus-off recovery on an idle wire), and the rogue's next frame counts.
+        """
+        faults = self.faults
+        if faults is None:
+            if not self.pending:
+                return math.inf
+            return max(self.idle_s, min(q.enqueued_s for q in self.pending))
+        bit_s = 1.0 / self.timing.bitrate
+        earliest = {n: faults.earliest_s(n, bit_s) for n in {q.node for q in self.pending}}
+        at = min((max(q.enqueued_s, earliest[q.node]) for q in self.pending),
+                 default=math.inf)
+        return max(self.idle_s, min(at, faults.rogue_next_s))
 
     def place_one(self) -> WireFrame | None:
-        """Arbitrate once at :meth:`next_arbitration_s` and put the winner on the wire.
+        """Arbitrate once at :meth:`next_arbitration_s` and put the winner on the wire;
+        return it, or None if nothing was delivered (nothing pending; with faults: the
+        attempt was destroyed, or what was pending is lost).
 
         The caller asserts that every frame handed over by then has been enqueued.
         """
         at = self.next_arbitration_s()
         if at == math.inf:
             return None
-        winner = min(self._offers(at),
-                     key=lambda q: (q.msg.arbitration_id, q.node, q.order))
-        self.pending.remove(winner)
+        faults = self.faults
+        bit_s = 1.0 / self.timing.bitrate
+        if faults is None:
+            offers = self._offers(at)
+        else:
+            faults.before_arbitration(self, at)
+            offers = [q for q in self._offers(at) if faults.may_offer(q.node, at, bit_s)]
+            if not offers:
+                self.idle_s = max(self.idle_s, at)
+                return None
+        winner = min(offers, key=lambda q: (q.msg.arbitration_id, q.node, q.order))
         bits = self.timing.bits_of(winner.msg)
         to_end, to_idle = self.timing.times(bits)
+        if faults is not None:
+            last_eof_bit = bits.bits - 4  # SOF is bit 0; the intermission's 3 follow EOF
+            bit = faults.error_bit(winner.node, winner.msg, at, last_eof_bit)
+            if bit is not None:
+                # the tail is at the nominal rate: time the error from the delivery back
+                # (a bit number inside an FD data phase is refused before the run)
+                error_s = at + to_end - (last_eof_bit + 1 - bit) * bit_s
+                self.idle_s = faults.destroyed(winner, at, error_s, bit, bit_s)
+                return None
+        self.pending.remove(winner)
         placed = WireFrame(winner.node, winner.msg, winner.enqueued_s, at, at + to_end,
                            at + to_idle, bits, winner.order)
         self.idle_s = placed.idle_s
         self.placed_count += 1
+        if faults is not None:
+            faults.delivered(winner.node, at, placed.end_s, placed.idle_s, bit_s)
         return placed
 
     def settle(self, known_until_s: float) -> list[WireFrame]:
@@ -186,16 +224,23 @@ class Wire:
         enqueued: arbitration then cannot change. Returns the frames placed, in order.
         """
         placed = []
-        while self.pending and self.next_arbitration_s() <= known_until_s:
+        while (at := self.next_arbitration_s()) <= known_until_s and at < math.inf:
             frame = self.place_one()
-            assert frame is not None
-            placed.append(frame)
+            if frame is not None:
+                placed.append(frame)
         return placed
 
 
 def schedule(frames: Iterable[Queued], *, timing: BusTiming | None = None,
-             queue: Queue = "priority") -> list[WireFrame]:
-    """Place a complete set of frames on an idle wire; return them in wire order."""
-    wire = Wire(timing or BusTiming(), queue)
+             queue: Queue = "priority", faults: WireFaultModel | None = None
+             ) -> list[WireFrame]:
+    """Place a complete set of frames on an idle wire; return them in wire order (with a
+    rogue without end, only the rig's frames: the wire stops when they are placed)."""
+    wire = Wire(timing or BusTiming(), queue, faults=faults)
     wire.pending = list(frames)
-    return wire.settle(math.inf)
+    placed = []
+    while any(q.node != "rogue" for q in wire.pending):
+        frame = wire.place_one()
+        if frame is not None:
+            placed.append(frame)
+    return placed
