@@ -156,7 +156,7 @@ def build(args: argparse.Namespace, options: RunOptions) -> ControllerSetup:
                                     lockstep=options.lockstep, choice=resolve_bus(args),
                                     compute_us=options.lockstep_compute_us,
                                     synchronous=driver_class(options.drives).synchronous)
-    check_faults(bus_timing, faults)
+    bus_timing = check_faults(bus_timing, faults, lockstep=options.lockstep, seed=options.seed)
     notes = [] if bus_timing is None else [check_frame_set(bus_timing, options.rate_hz)]
     if bus_timing is not None and not options.lockstep:
         notes.append("note: --bus-timing in real time is experimental (docs/bus-timing.md)")
@@ -262,6 +262,10 @@ def run(args: argparse.Namespace) -> int:
             if options.log_frames:
                 from logs.frames import FrameLogger
                 bus.hook = FrameLogger(log, node.log_time_ns)
+            if isinstance(bus, TimedBus) and bus.model.faults is not None:
+                from logs.frames import WireEventLogger
+                wire_log = WireEventLogger(log, frames=bool(options.log_frames))
+                bus.on_wire_event, bus.on_rogue = wire_log, wire_log.rogue
             host: HostCpuWindow | None = None
             try:
                 node.handshake()

@@ -85,9 +85,9 @@ __all__ = [
     "ROLES",
     "BusFaults",
     "FaultConfig",
+    "FaultyBus",
     "Rogue",
     "WireFaults",
-    "FaultyBus",
     "load_faults",
     "parse_time",
     "wrap_bus",
@@ -521,7 +521,7 @@ def _wire_faults(common: Mapping[str, Any], per_role: Mapping[str, Mapping[str, 
     off: dict[str, tuple[tuple[float, float], ...]] = {}
     for role in ROLES:
         values = {k: v for k, v in common.items() if k != "rogue"} | dict(per_role[role])
-        name = f"{role}." if role in per_role and per_role[role] else ""
+        name = f"{role}." if per_role.get(role) else ""
         if "error_frames" in values:
             errors[role] = _probability(values["error_frames"], f"{name}error_frames")
         where[role] = _error_bit(values.get("error_bit", "crc"), f"{name}error_bit")

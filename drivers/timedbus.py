@@ -28,6 +28,7 @@ timed like the rest but the plant applies them when it reads them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -40,8 +41,9 @@ from drivers import codec, protocol
 from drivers.bus import BusChoice, CountingBusWrapper, FrameBus, FrameHook
 from drivers.bustime import DEFAULT_BITRATE, max_stuff_bits, unstuffed_stuffable_bits
 from drivers.errors import ConfigError
-from drivers.faults import FaultConfig
+from drivers.faults import FaultConfig, WireFaults
 from drivers.wire import BusTiming, Queue, Queued, Wire, WireFrame
+from drivers.wirefaults import ROGUE, WireEvent, WireFaultModel
 
 __all__ = [
     "LOAD_WARNING",
@@ -78,6 +80,10 @@ class BusTimingConfig:
     timing: BusTiming
     compute_s: float = 0.0
     queue: Queue = "priority"
+    #: bus-level faults of the wire (``--faults`` wire keys), or None
+    faults: WireFaults | None = None
+    #: the run's seed: both nodes' models draw the same errors
+    seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """For run.json."""
@@ -143,18 +149,37 @@ def resolve_bus_timing(args: argparse.Namespace, *, enabled: bool, lockstep: boo
     return BusTimingConfig(timing, (compute_us or 0.0) / 1e6)
 
 
-def check_faults(config: BusTimingConfig | None, faults: FaultConfig) -> None:
-    """Refuse bus-level faults (and a dead drive, which silences frames) on the modeled wire:
-    a frame lost at its sender is known to one node's model only, and the two would part.
+def check_faults(config: BusTimingConfig | None, faults: FaultConfig, *, lockstep: bool = True,
+                 seed: int = 0) -> BusTimingConfig | None:
+    """Refuse faults the modeled wire cannot have, and give it its own (the wire keys).
 
-    :raises ConfigError: naming what is not modeled yet
+    The sender-side bus faults and a dead drive are refused with the model (a frame lost at
+    its sender is known to one node's model only, and the two would part); the wire keys
+    need the model, and lock-step.
+
+    :returns: ``config`` with the wire faults and the seed (None without the model)
+    :raises ConfigError: naming what is not modeled
     """
+    wire = faults.wire
     if config is None:
-        return
+        if wire.active:
+            raise ConfigError("the wire faults error_frames, bus_off and rogue are faults of "
+                              "the modeled wire: they need --bus-timing")
+        return None
     if any(b.active for b in faults.bus.values()) or faults.dead_drives():
         raise ConfigError("--bus-timing with bus faults (or dead_drive) is not modeled yet: "
-                          "both nodes must see every frame; use device faults, or run "
-                          "without --bus-timing")
+                          "both nodes must see every frame; use the wire faults "
+                          "(error_frames, bus_off, rogue), device faults, or no --bus-timing")
+    if not wire.active:
+        return config
+    if not lockstep:
+        raise ConfigError("wire faults need --lockstep: the real-time shared wire places "
+                          "frames as they come and cannot destroy or retransmit them")
+    if config.timing.fd and config.timing.data_bitrate is not None and any(
+            not isinstance(b, str) or b == "random" for b in wire.error_bit.values()):
+        raise ConfigError("error_bit=N or random on CAN FD with a data rate: a bit number "
+                          "inside the data phase has no fixed time; use crc or end")
+    return dataclasses.replace(config, faults=wire, seed=seed)
 
 
 # -- the frame set before a run ---------------------------------------------------------------
@@ -245,6 +270,13 @@ class LockstepBusModel:
     the controller's, :meth:`plant_frame` for the plant's. Each frame placed on the wire is
     passed to :attr:`on_placed` (a predicted SYNC once it has really been sent).
 
+    With wire faults (``config.faults``) the wire destroys and retransmits frames, nodes go
+    bus-off, a rogue floods it, and a frame may be lost (:meth:`lost`); each cycle then has
+    a deadline, the next SYNC's hand-over at ``(k + 1) · period``: a SYNC not on the wire by
+    then is lost (the next one overwrites it: the plant never sees it), and the controller
+    computes at the deadline with what has been delivered by then (:meth:`ready_s`). Each
+    fault's trace goes to :attr:`on_event`.
+
     :param config: the modeled bus
     :param period_s: control period [s]
     """
@@ -255,8 +287,15 @@ class LockstepBusModel:
     def __init__(self, config: BusTimingConfig, period_s: float) -> None:
         self.config = config
         self.period_s = period_s
-        self.wire = Wire(config.timing, config.queue)
+        self.faults = (None if config.faults is None
+                       else WireFaultModel(config.faults, config.seed))
+        self.wire = Wire(config.timing, config.queue, faults=self.faults)
         self.on_placed: PlacedListener | None = None
+        self.on_event: Callable[[WireEvent], None] | None = None
+        #: SYNCs (unwrapped seq) that never went on the wire
+        self._sync_lost: set[int] = set()
+        #: frames lost (id -> the frame), kept as long as placed ones
+        self._lost: dict[int, tuple[can.Message, float]] = {}
         #: the current cycle (unwrapped SYNC seq; -1 before the first)
         self.seq = -1
         self._sync_end: dict[int, float] = {}
@@ -286,15 +325,24 @@ class LockstepBusModel:
         """A frame the plant sent; returns whether it is timed."""
         if self.seq < 0:
             return False
-        self.wire.enqueue("plant", self._sync_end[self.seq], [msg])
+        self.wire.enqueue("plant", self._answer_at(), [msg])
         self._answered.append(msg)
         if msg.arbitration_id in AWAITED and not msg.is_extended_id:
             self._awaited.append(msg)
         return True
 
     def flush(self) -> None:
-        """Place everything still pending (the end of the run)."""
-        while self.wire.pending:
+        """Place everything still pending (the end of the run); with wire faults, up to
+        :attr:`KEEP_PERIODS` periods after the last hand-over (a rogue may starve the rest,
+        and it may not end)."""
+        if self.faults is None:
+            while self.wire.pending:
+                self._place_one()
+            return
+        rig = [q.enqueued_s for q in self.wire.pending if q.node != ROGUE]
+        until = max(rig, default=0.0) + self.KEEP_PERIODS * self.period_s
+        while (any(q.node != ROGUE for q in self.wire.pending)
+               and self.wire.next_arbitration_s() < until):
             self._place_one()
 
     # -- results --------------------------------------------------------------------------
@@ -308,9 +356,26 @@ class LockstepBusModel:
         entry = self._placed.get(id(msg))
         return entry[1] if entry is not None and entry[0] is msg else None
 
+    def lost(self, msg: can.Message) -> bool:
+        """Whether the wire lost ``msg`` (recently): its node never sent it (wire faults)."""
+        entry = self._lost.get(id(msg))
+        return entry is not None and entry[0] is msg
+
+    def sync_lost(self, seq: int) -> bool:
+        """Whether SYNC ``seq`` (unwrapped) never went on the wire (wire faults)."""
+        return seq in self._sync_lost
+
+    def ready_s(self) -> float:
+        """When the controller computes the current cycle [s] (:meth:`_ready`)."""
+        return self._ready()
+
     def stats(self) -> dict[str, Any]:
-        """The wire's figures for run.json (:meth:`WireStats.to_dict`)."""
-        return self.figures.to_dict()
+        """The wire's figures for run.json (:meth:`WireStats.to_dict`; with wire faults,
+        ``faults``: their counts, each node's counters and the frame delayed most)."""
+        out = self.figures.to_dict()
+        if self.faults is not None:
+            out["faults"] = {**self.faults.stats(), "most_delayed": self.figures.most_delayed()}
+        return out
 
     # -- the cycle --------------------------------------------------------------------------
 
@@ -337,7 +402,11 @@ class LockstepBusModel:
         self._predicted[nxt] = None
         self.wire.enqueue("controller", nxt * self.period_s,
                           [codec.make_message("SYNC", {"seq": nxt & 0xFFFF})])
-        while seq not in self._sync_end:
+        deadline = (seq + 1) * self.period_s
+        while seq not in self._sync_end and seq not in self._sync_lost:
+            if self.faults is not None and self.wire.next_arbitration_s() >= deadline:
+                self._sync_lost.add(seq)  # SYNC seq + 1 overwrites it there
+                break
             self._place_one()
         self.seq = seq
         self._awaited, self._answered, self._ready_s = [], [], None
@@ -345,11 +414,22 @@ class LockstepBusModel:
         self._placed = {k: v for k, v in self._placed.items() if v[1].end_s >= old}
         for gone in [s for s in self._sync_end if s < seq - self.KEEP_PERIODS]:
             del self._sync_end[gone]
+        if self.faults is not None:
+            self._sync_lost = {s for s in self._sync_lost if s >= seq - self.KEEP_PERIODS}
+            self._lost = {k: v for k, v in self._lost.items() if v[1] >= old}
+
+    def _answer_at(self) -> float:
+        """When the plant hands its answer to the current SYNC over [s]: at SYNC's end (at
+        the deadline if that SYNC was lost: what it sends then is not an answer)."""
+        end = self._sync_end.get(self.seq)
+        return (self.seq + 1) * self.period_s if end is None else end
 
     def _ready(self) -> float:
         """When the controller has the cycle's sensor frames [s]: the end of the last of the
         encoder and IMU frames (all of the plant's answer if none came; SYNC's end if the
         plant sent nothing)."""
+        if self._ready_s is None and self.faults is not None:
+            self._ready_s = self._ready_by_deadline()
         if self._ready_s is None:
             wanted = self._awaited or self._answered
             while any(self.placed(m) is None for m in wanted):
@@ -358,8 +438,26 @@ class LockstepBusModel:
             self._ready_s = max(ends, default=self._sync_end[self.seq])
         return self._ready_s
 
+    def _ready_by_deadline(self) -> float:
+        """With wire faults: the end of the last awaited frame, or the cycle's deadline if
+        one has not started by then (or the SYNC was lost); what comes later is missing for
+        this cycle."""
+        deadline = (self.seq + 1) * self.period_s
+        wanted = self._awaited or self._answered
+        while (any(self.placed(m) is None and not self.lost(m) for m in wanted)
+               and self.wire.next_arbitration_s() < deadline):
+            self._place_one()
+        ends = [wf.end_s for m in wanted if (wf := self.placed(m)) is not None]
+        if self.seq in self._sync_lost or len(ends) < len(wanted):
+            ends.append(deadline)
+        return max(ends, default=self._sync_end.get(self.seq, deadline))
+
     def _place_one(self) -> None:
         frame = self.wire.place_one()
+        if self.faults is not None:
+            self._faults_did(self.faults.take_events())
+            if frame is None:
+                return
         assert frame is not None
         msg = frame.msg
         if frame.node == "controller" and msg.arbitration_id == _SYNC_ID:
@@ -370,11 +468,25 @@ class LockstepBusModel:
             self._sync_end[seq] = frame.end_s
         self._emit(frame)
 
+    def _faults_did(self, events: list[WireEvent]) -> None:
+        for event in events:
+            msg = event.msg
+            if event.kind == "lost" and msg is not None:
+                self._lost[id(msg)] = (msg, event.t_s)
+                if event.node == "controller" and msg.arbitration_id == _SYNC_ID:
+                    self._sync_lost.add(codec.unwrap_seq(
+                        self.seq, int.from_bytes(bytes(msg.data[:2]), "little")))
+            elif event.kind == "error":
+                self.figures.add_error(event)
+            if self.on_event is not None:
+                self.on_event(event)
+
     def _emit(self, frame: WireFrame) -> None:
         msg = frame.msg
         self._placed[id(msg)] = (msg, frame)
         self.figures.add(frame.node == "controller", msg.arbitration_id, bytes(msg.data),
-                         frame.enqueued_s, frame.start_s, frame.end_s, frame.idle_s)
+                         frame.enqueued_s, frame.start_s, frame.end_s, frame.idle_s,
+                         rig=frame.node != ROGUE)
         if self.on_placed is not None:
             self.on_placed(frame)
 
@@ -405,13 +517,31 @@ class WireStats:
         self._recent: list[tuple[float, float, int]] = []
         #: the SYNC that waited longest: (wait [s], seq, id of the frame on the wire then)
         self.worst_sync: tuple[float, int, int | None] | None = None
+        #: the rig's frame that waited longest: (wait [s], id, hand-over [s])
+        self.worst_wait: tuple[float, int, float] | None = None
+        #: wire time of destroyed attempts and their error frames [s]
+        self.error_busy_s = 0.0
+
+    def add_error(self, event: WireEvent) -> None:
+        """A destroyed attempt: its wire time, SOF to the end of the intermission."""
+        self.error_busy_s += event.idle_s - event.start_s
+        self.busy_s += event.idle_s - event.start_s
+
+    def most_delayed(self) -> dict[str, Any] | None:
+        """The rig's frame that waited longest for the wire, for run.json."""
+        if self.worst_wait is None:
+            return None
+        wait, can_id, at = self.worst_wait
+        return {"id": f"0x{can_id:03x}", "wait_us": wait * 1e6, "handed_over_s": at}
 
     def add(self, from_controller: bool, can_id: int, data: bytes, enqueued_s: float,
-            start_s: float, end_s: float, idle_s: float) -> None:
+            start_s: float, end_s: float, idle_s: float, *, rig: bool = True) -> None:
         """One frame carried (times [s] on the model's clock)."""
         self.frames += 1
         self.busy_s += idle_s - start_s
         wait = start_s - enqueued_s
+        if rig and (self.worst_wait is None or wait > self.worst_wait[0]):
+            self.worst_wait = (wait, can_id, enqueued_s)
         self.waits.setdefault(can_id, []).append(wait)
         if self.first_start_s is None or start_s < self.first_start_s:
             self.first_start_s = start_s
@@ -488,6 +618,14 @@ class TimedBus(CountingBusWrapper):
         self._direction: dict[int, tuple[can.Message, str]] = {}
         self._mine = model.controller_frame if role == "controller" else model.plant_frame
         self._theirs = model.plant_frame if role == "controller" else model.controller_frame
+        #: controller, wire faults: the plant's frames not yet delivered to it
+        self._held: list[can.Message] = []
+        self._horizon_s = -math.inf
+        #: sees what the wire faults did (a :class:`logs.frames.WireEventLogger`), if set
+        self.on_wire_event: Callable[[WireEvent], None] | None = None
+        #: sees each rogue frame delivered, if set
+        self.on_rogue: PlacedListener | None = None
+        model.on_event = self._wire_event
 
     @property
     def injected(self) -> Any:
@@ -501,21 +639,68 @@ class TimedBus(CountingBusWrapper):
 
     def recv_all(self, timeout: float | None) -> list[can.Message]:
         """Receive as the bus underneath does; each frame goes to the model as the other
-        node's."""
+        node's.
+
+        With wire faults a node gets only what the wire delivered: the plant never sees a
+        SYNC that was lost; the controller gets the plant's frames once the plant has
+        answered (the barrier), those delivered by the time it computes (the cycle's
+        deadline at the latest), in wire order; later ones in a later cycle, lost ones
+        never.
+        """
         frames = self._inner.recv_all(timeout)
+        if self.model.faults is None:
+            for msg in frames:
+                self._note(msg, "rx", self._theirs)
+            return frames
+        out = []
         for msg in frames:
-            self._note(msg, "rx", self._theirs)
-        return frames
+            timed = self._note(msg, "rx", self._theirs)
+            if not timed:
+                out.append(msg)
+            elif self.role == "controller":
+                self._held.append(msg)
+            elif not (msg.arbitration_id == _SYNC_ID and self.model.sync_lost(self.model.seq)):
+                out.append(msg)
+        if self.role == "controller" and self._held:
+            if self._inner.cycle_answered(self.model.seq):
+                self._horizon_s = self.model.ready_s()
+            out += self._release()
+        return out
+
+    def _release(self) -> list[can.Message]:
+        """The held frames delivered by the horizon, in wire order (lost ones dropped)."""
+        due: list[tuple[float, can.Message]] = []
+        keep = []
+        for msg in self._held:
+            frame = self.model.placed(msg)
+            if frame is not None and frame.end_s <= self._horizon_s:
+                due.append((frame.end_s, msg))
+            elif not self.model.lost(msg):
+                keep.append(msg)
+        self._held = keep
+        return [msg for _, msg in sorted(due, key=lambda d: d[0])]
 
     def _note(self, msg: can.Message, direction: str,
-              feed: Callable[[can.Message], bool]) -> None:
+              feed: Callable[[can.Message], bool]) -> bool:
         if self.hook is not None:
             self._direction[id(msg)] = (msg, direction)
-        if not feed(msg) and self.hook is not None:
+        timed = feed(msg)
+        if not timed and self.hook is not None:
             del self._direction[id(msg)]
             self.hook(msg, direction)
+        return timed
+
+    def _wire_event(self, event: WireEvent) -> None:
+        if event.kind == "lost" and event.msg is not None:
+            entry = self._direction.get(id(event.msg))
+            if entry is not None and entry[0] is event.msg:
+                del self._direction[id(event.msg)]
+        if self.on_wire_event is not None:
+            self.on_wire_event(event)
 
     def _placed(self, frame: WireFrame) -> None:
+        if frame.node == ROGUE and self.on_rogue is not None:
+            self.on_rogue(frame)
         if self.hook is None:
             return
         entry = self._direction.pop(id(frame.msg), None)

@@ -224,13 +224,16 @@ class WireFaultModel:
                     newest[key] = q
         keep = []
         for q in wire.pending:
-            c = self.counters.get(q.node)
-            if q.enqueued_s <= at and c is not None and (
-                    (t := c.lost_at(q.enqueued_s, at)) is not None):
-                self._lost(q, t, "bus_off")
-            elif (q.enqueued_s <= at and (best := newest[(q.node, q.msg.arbitration_id)])
-                    .enqueued_s > q.enqueued_s):
-                self._lost(q, best.enqueued_s, "overwritten")
+            if q.enqueued_s > at:
+                keep.append(q)
+                continue
+            counters = self.counters.get(q.node)
+            off_s = None if counters is None else counters.lost_at(q.enqueued_s, at)
+            latest = newest[(q.node, q.msg.arbitration_id)]
+            if off_s is not None:
+                self._lost(q, off_s, "bus_off")
+            elif latest.enqueued_s > q.enqueued_s:
+                self._lost(q, latest.enqueued_s, "overwritten")
             else:
                 keep.append(q)
         wire.pending[:] = keep
@@ -326,7 +329,7 @@ class WireFaultModel:
         for c in self.counters.values():
             if c.state == "off":
                 bits = (at - c.run_start_s) / bit_s
-                c.runs += int(math.floor(bits / RECESSIVE_RUN_BITS + _EPS))
+                c.runs += math.floor(bits / RECESSIVE_RUN_BITS + _EPS)
                 c.run_start_s = math.inf
 
     def _restate(self, node: str, c: NodeCounters, t_s: float) -> None:

@@ -1,4 +1,5 @@
-"""``--log-frames``: every CAN frame a node sends or receives, on ``/can/frames``.
+"""``--log-frames``: every CAN frame a node sends or receives, on ``/can/frames``; and what the
+wire faults did (:class:`WireEventLogger`).
 
 With ``--bus-timing`` each record also carries the frame's modeled time on the wire
 (``bus_start_s``: SOF, ``bus_end_s``: end of EOF, its delivery; ``bus_wait_s``: from its
@@ -8,12 +9,14 @@ frames before the first SYNC) the three are null.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import can
 
 from drivers.sharedwire import Placed
 from drivers.wire import WireFrame
+from drivers.wirefaults import WireEvent
 from logs.writer import LogWriter
 
 
@@ -50,3 +53,51 @@ class FrameLogger:
             "bus_start_s": None if frame is None else frame.start_s,
             "bus_end_s": None if frame is None else frame.end_s,
             "bus_wait_s": None if frame is None else frame.waited_s})
+
+
+class WireEventLogger:
+    """The wire faults' trace in the controller's log (lock-step, ``--bus-timing``).
+
+    Each node's TEC/REC state change (error-active, error-passive, bus-off) is an ``/events``
+    record (``wire.<node>``; WARNING for passive, ERROR for bus-off, INFO back to active);
+    with ``frames`` (``--log-frames``) every destroyed attempt, lost frame and rogue frame is
+    also a ``/can/wire`` record, at its model time (the log clock in lock-step).
+    """
+
+    def __init__(self, log: LogWriter, *, frames: bool) -> None:
+        self.log = log
+        self.channel = log.channel("/can/wire") if frames else None
+
+    def __call__(self, event: WireEvent) -> None:
+        """Record ``event``."""
+        ns = round(event.t_s * 1e9)
+        if event.kind == "state":
+            level = {"active": "INFO", "passive": "WARNING", "off": "ERROR"}[event.state]
+            name = {"active": "error-active", "passive": "error-passive",
+                    "off": "bus-off"}[event.state]
+            self.log.event(ns, level, f"wire.{event.node}",
+                           f"{event.node} {name} (TEC {event.tec}, REC {event.rec})")
+        if self.channel is None:
+            return
+        msg = event.msg
+        self.log.write(self.channel, ns, {
+            "t": event.t_s, "kind": event.kind, "node": event.node,
+            "id": None if msg is None else msg.arbitration_id,
+            "data": None if msg is None else bytes(msg.data).hex(),
+            "bus_handed_over_s": _finite(event.enqueued_s),
+            "bus_start_s": _finite(event.start_s), "error_s": _finite(event.error_s),
+            "bus_end_s": _finite(event.end_s), "bus_idle_s": _finite(event.idle_s),
+            "error_bit": None if event.error_bit < 0 else event.error_bit,
+            "reason": event.reason or None, "tec": event.tec, "rec": event.rec,
+            "state": event.state or None})
+
+    def rogue(self, frame: WireFrame) -> None:
+        """A rogue frame delivered (``/can/wire``, kind ``rogue``)."""
+        if self.channel is None:
+            return
+        self.__call__(WireEvent("rogue", frame.end_s, frame.node, frame.msg, frame.enqueued_s,
+                                frame.start_s, end_s=frame.end_s, idle_s=frame.idle_s))
+
+
+def _finite(value: float) -> float | None:
+    return None if math.isnan(value) else value  # NaN: not given

@@ -309,6 +309,31 @@ _WMR_SCHEMAS: tuple[Schema, ...] = (
                                   "for the wire and for arbitration [s]"),
         },
     ),
+    _object_schema(
+        "wmr_hil.WireEvent",
+        "What a wire fault did on the modeled wire (--bus-timing, wire faults, --log-frames).",
+        {
+            "t": _T,
+            "kind": {"enum": ["error", "lost", "rogue", "state"],
+                     "description": "a destroyed attempt, a frame never sent, a rogue frame, "
+                                    "a node's TEC/REC state change"},
+            "node": {"type": "string", "description": "controller, plant or rogue"},
+            "id": _number("arbitration id (null: state)"),
+            "data": {"type": ["string", "null"], "description": "payload as lowercase hex"},
+            "bus_handed_over_s": _number("hand-over to the node's controller [s]"),
+            "bus_start_s": _number("start of frame of the attempt [s]"),
+            "error_s": _number("error: the error flag's first bit [s]"),
+            "bus_end_s": _number("error: end of the error delimiter; rogue: delivery [s]"),
+            "bus_idle_s": _number("end of the intermission after it [s]"),
+            "error_bit": _number("error: the bit the error flag starts at (SOF = 0)"),
+            "reason": {"type": ["string", "null"],
+                       "description": "lost: bus_off or overwritten"},
+            "tec": _integer("state: transmit error counter"),
+            "rec": _integer("state: receive error counter"),
+            "state": {"type": ["string", "null"],
+                      "description": "state: active, passive or off"},
+        },
+    ),
 )
 
 # --- Foxglove schemas -------------------------------------------------------------------------
@@ -345,6 +370,8 @@ TOPICS: Mapping[str, Topic] = {
         Topic("/bus/heartbeat", "wmr_hil.BusHeartbeat", "controller", "heartbeats received"),
         Topic("/bus/rejections", "wmr_hil.BusRejection", "both", "rejected frames"),
         Topic("/can/frames", "wmr_hil.CanFrame", "both", "raw frames (--log-frames)"),
+        Topic("/can/wire", "wmr_hil.WireEvent", "controller",
+              "wire faults on the modeled wire (--log-frames)"),
         Topic("/pose/truth", "foxglove.PoseInFrame", "plant", "true axle midpoint pose"),
         Topic("/pose/estimate", "foxglove.PoseInFrame", "controller", "estimated pose"),
         Topic("/pose/reference", "foxglove.PoseInFrame", "controller", "reference pose"),

@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
                                     lockstep=options.lockstep, choice=resolve_bus(args),
                                     compute_us=options.lockstep_compute_us,
                                     synchronous=driver_class(options.drives).synchronous)
-    check_faults(bus_timing, faults)
+    bus_timing = check_faults(bus_timing, faults, lockstep=options.lockstep, seed=options.seed)
     live = live_target(args)
     rt_text, poller = apply_policy(options.rt, options.idle_poll, cpu=0)
     folder = prepare_run_folder(options.out)

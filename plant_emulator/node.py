@@ -282,6 +282,8 @@ class PlantNode:
         keep = []
         for msg, command in self._deferred:
             frame = self.bus_model.placed(msg)
+            if frame is None and self.bus_model.lost(msg):
+                continue  # never on the wire (wire faults): the drive never hears it
             if frame is not None and frame.end_s <= sample_at:
                 due.append((frame.end_s, command))
             else:
