@@ -557,15 +557,15 @@ def bus_figures(controller_stats: Mapping[str, Any]) -> dict[str, Any] | None:
     """The modeled wire's figures of a ``--bus-timing`` run (None without the model), as the
     controller's model measured them (run.json ``controller_stats.bus_timing``,
     :meth:`drivers.timedbus.LockstepBusModel.stats`): the measured load, SYNC to torque
-    received p50/p99 [us], each identifier's wait for the wire p50/p99 [us] and the SYNC that
-    waited longest."""
+    received p50/p99 [us], each identifier's wait for the wire p50/p99 [us], the SYNC that
+    waited longest and, with wire faults, their counts (``faults``)."""
     stats = controller_stats.get("bus_timing")
     if not isinstance(stats, Mapping):
         return None
     return {key: stats.get(key) for key in (
         "bitrate", "data_bitrate", "fd", "compute_s", "load", "frames",
         "sync_to_torque_p50_us", "sync_to_torque_p99_us", "sync_to_torque_max_us",
-        "wait_us", "worst_sync_wait")}
+        "wait_us", "worst_sync_wait", "faults")}
 
 
 def _bus_text(bus: Mapping[str, Any]) -> str:
@@ -581,7 +581,20 @@ def _bus_text(bus: Mapping[str, Any]) -> str:
     return (f"measured {_fmt(bus['load'], 100, '.0f')} % of {rate} (modeled wire); SYNC to "
             f"torque received p50 {_fmt(bus['sync_to_torque_p50_us'], 1, '.0f')} / p99 "
             f"{_fmt(bus['sync_to_torque_p99_us'], 1, '.0f')} us; {delayed}; wait p50/p99 "
-            f"[us]: {waits or 'none'}")
+            f"[us]: {waits or 'none'}" + _wire_faults_text(bus.get("faults")))
+
+
+def _wire_faults_text(faults: Any) -> str:
+    """The wire faults' counts (``bus_timing.faults``), or nothing without them."""
+    if not isinstance(faults, Mapping):
+        return ""
+    worst = faults.get("most_delayed")
+    delayed = ("" if not worst else
+               f", delayed most {worst['id']} {worst['wait_us']:.0f} us")
+    return (f"; wire faults: {faults['error_frames']} error frames, "
+            f"{faults['bus_off_episodes']} bus-off episodes, {faults['rogue_frames']} rogue "
+            f"frames, lost {faults['lost_bus_off']} to bus-off and "
+            f"{faults['lost_overwritten']} overwritten{delayed}")
 
 
 def _fmt(value: Any, scale: float = 1.0, fmt: str = ".2f") -> str:

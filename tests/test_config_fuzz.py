@@ -239,11 +239,15 @@ def test_random_toml_waypoints_are_accepted_or_refused_in_one_line(doc: dict[str
 # --- drivers.faults -------------------------------------------------------------------------
 
 FAULT_KEYS = ["drop", "burst", "delay", "jitter", "duplicate", "reorder", "corrupt", "ids",
+              "error_frames", "error_bit", "bus_off", "rogue",
               *DEVICE_KEYS, "plant", "controller"]
 spec_items = st.tuples(st.sampled_from(["", "plant.", "controller.", "x."]),
                        st.one_of(st.sampled_from(FAULT_KEYS), words(5)),
                        st.one_of(st.sampled_from(["0.1", "2ms", "0.1:5", "left@1s:2s", "1s",
-                                                  "0.5@1s", "ENCODER_L+0x182", "2"]),
+                                                  "0.5@1s", "ENCODER_L+0x182", "2", "crc",
+                                                  "end", "random", "40", "0", "2s:0.5s",
+                                                  "0x001@1s", "0x050:200us@2s:1s",
+                                                  "SYNC:0s@1s", "0x900@1s"]),
                                  words(8)))
 
 
@@ -255,6 +259,24 @@ def test_random_fault_specs_and_tables_are_accepted_or_refused_in_one_line(
         spec: str, table: dict[str, Any]) -> None:
     accepted_or_config_error(lambda: load_faults(spec, table))
     accepted_or_config_error(lambda: load_faults(spec, None))
+
+
+@FUZZ
+@given(st.lists(spec_items, max_size=4).map(
+    lambda items: ",".join(f"{r}{k}={v}" for r, k, v in items)),
+       st.sampled_from([None, "classic", "fd", "fd-brs"]), st.booleans())
+def test_random_wire_fault_specs_pass_the_bus_model_check_or_get_one_line(
+        spec: str, bus: str | None, lockstep: bool) -> None:
+    """What wmr-hil run checks before it starts: the spec, then the model's refusals (a wire
+    fault without --bus-timing or in real time, error_bit=N inside an FD data phase)."""
+    from drivers.timedbus import BusTimingConfig, check_faults
+    from drivers.wire import BusTiming
+    config = None if bus is None else BusTimingConfig(BusTiming(
+        1e6, 5e6 if bus == "fd-brs" else None, fd=bus != "classic"))
+
+    def check() -> None:
+        check_faults(config, load_faults(spec, None), lockstep=lockstep, seed=1)
+    accepted_or_config_error(check)
 
 
 # --- every table, through what wmr-hil run checks before it starts -------------------------
