@@ -142,3 +142,44 @@ def test_real_time_run_on_vcan0_rejects_injected_frames_and_kernel_filters_junk(
     assert tracking["cycles_joined"] > 0
     assert math.isfinite(tracking["rms_position_m"])
     assert math.isfinite(tracking["rms_heading_deg"])
+
+
+def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
+    """The bus-time model over the kernel's vcan0 (lock-step, --bus-timing --log-frames):
+    the recorded /can/frames wire times have no overlap, every wait is explained by frames
+    on the wire that won arbitration, and both nodes recorded the same wire."""
+    import numpy as np
+
+    from logs.reader import read_topic_table
+    folder = _run_folder("bus-timing")
+    result = _wmr_hil("-i", "socketcan", "-c", CHANNEL, "--lockstep", "--rate", "50",
+                      "--duration", "4", "--bus-timing", "--log-frames", "--out", str(folder))
+    assert result.returncode == 0, result.stderr
+    run = json.loads((folder / "run.json").read_text())
+    assert run["run"]["bus"]["channel"] == CHANNEL
+    tables = {}
+    for process in ("plant", "controller"):
+        table = read_topic_table(folder / f"{process}.mcap", "/can/frames")
+        keep = np.isfinite(table["bus_start_s"])
+        tables[process] = {k: np.asarray(v)[keep] for k, v in table.items()}
+    frames = tables["plant"]
+    order = np.argsort(frames["bus_start_s"], kind="stable")
+    start, end, wait, ids = (frames[k][order] for k in ("bus_start_s", "bus_end_s",
+                                                         "bus_wait_s", "id"))
+    assert start.size >= 200 * 6
+    idle = end + 3 / 1e6
+    assert np.all(start[1:] >= idle[:-1] - 1e-12), "two frames on the wire at once"
+    enqueued = start - wait
+    for i in np.flatnonzero(wait > 1e-12):
+        during = (start < start[i]) & (idle > enqueued[i] + 1e-12)
+        assert np.all(ids[during & (start >= enqueued[i] - 1e-12)] <= ids[i])
+        covered = enqueued[i]
+        for j in np.flatnonzero(during):
+            assert start[j] <= covered + 1e-12, "an idle gap while a frame waited"
+            covered = max(covered, idle[j])
+        assert covered >= start[i] - 1e-12
+
+    def rows(t: dict[str, Any]) -> list[tuple[Any, ...]]:
+        return sorted(zip(t["bus_start_s"], t["bus_end_s"], t["id"], t["data"], strict=True))
+    assert rows(tables["plant"]) == rows(tables["controller"])
+    assert run["controller_stats"]["bus_timing"]["frames"] >= 200 * 6
