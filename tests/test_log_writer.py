@@ -95,6 +95,10 @@ def sample_messages(seq: int) -> dict[str, dict[str, Any]]:
         "/can/frames": {"t": t, "id": 0x201, "dlc": 4, "data": "0a0b0c0d", "direction": "tx",
                         "is_error": False, "is_remote": False, "is_extended": False,
                         "bus_start_s": None, "bus_end_s": None, "bus_wait_s": None},
+        "/can/wire": {"t": t, "kind": "error", "node": "plant", "id": 0x181,
+                      "data": "0a0b", "bus_handed_over_s": t, "bus_start_s": t,
+                      "error_s": t + 60e-6, "bus_end_s": t + 80e-6, "bus_idle_s": t + 83e-6,
+                      "error_bit": 60, "reason": None, "tec": 0, "rec": 0, "state": None},
         "/pose/truth": pose_in_frame(seq * 1_000_000, x1, y1, theta),
         "/pose/estimate": pose_in_frame(seq * 1_000_000, x1, y1, theta),
         "/pose/reference": pose_in_frame(seq * 1_000_000, x2, y2, theta),
@@ -129,7 +133,7 @@ def test_every_topic_of_the_contract_has_a_schema() -> None:
                 "/pose/truth", "/pose/estimate", "/pose/reference", "/events", "/tf",
                 "/control/command", "/control/internal", "/estimator/innovation",
                 "/drives/state", "/bus/heartbeat", "/bus/rejections", "/can/frames",
-                "/scene/reference_path"}
+                "/can/wire", "/scene/reference_path"}
     assert set(TOPICS) == contract
     assert all(topic.schema_name in SCHEMAS for topic in TOPICS.values())
 
