@@ -520,15 +520,21 @@ def _wire_faults(common: Mapping[str, Any], per_role: Mapping[str, Mapping[str, 
     where: dict[str, str | int] = {}
     off: dict[str, tuple[tuple[float, float], ...]] = {}
     for role in ROLES:
-        values = {k: v for k, v in common.items() if k != "rogue"} | dict(per_role[role])
-        name = f"{role}." if per_role.get(role) else ""
-        if "error_frames" in values:
-            errors[role] = _probability(values["error_frames"], f"{name}error_frames")
-        where[role] = _error_bit(values.get("error_bit", "crc"), f"{name}error_bit")
-        if "bus_off" in values:
-            items = values["bus_off"]
-            items = items if isinstance(items, (list, tuple)) else [items]
-            off[role] = tuple(_window(v, f"{name}bus_off") for v in items)
+        for key in _WIRE_KEYS:  # a role's key overrides the common one; each named as given
+            if key in per_role[role]:
+                value, name = per_role[role][key], f"{role}.{key}"
+            elif key in common:
+                value, name = common[key], key
+            else:
+                continue
+            if key == "error_frames":
+                errors[role] = _probability(value, name)
+            elif key == "error_bit":
+                where[role] = _error_bit(value, name)
+            else:
+                items = value if isinstance(value, (list, tuple)) else [value]
+                off[role] = tuple(_window(v, name) for v in items)
+        where.setdefault(role, "crc")
     rogue = _rogue(common["rogue"]) if "rogue" in common else None
     return WireFaults(errors, where, off, {role: bus[role].ids for role in ROLES}, rogue)
 

@@ -203,3 +203,32 @@ def test_wire_faults_in_real_time_are_refused_naming_why() -> None:
     with pytest.raises(ConfigError, match="need --lockstep: the real-time shared wire"):
         check_faults(BusTimingConfig(BusTiming()), load_faults("rogue=0x001@1s", None),
                      lockstep=False)
+
+
+@pytest.mark.parametrize("name", ["errors", "low"])
+def test_both_nodes_recorded_the_same_wire_with_wire_faults(runs: dict[str, Path],
+                                                            name: str) -> None:
+    """Both models drew the same errors and placed the same frames, to the bit."""
+    def rows(process: str) -> list[tuple[Any, ...]]:
+        t = read_topic_table(runs[name] / f"{process}.mcap", "/can/frames")
+        keep = np.isfinite(t["bus_start_s"])
+        return sorted(zip(t["bus_start_s"][keep], t["bus_end_s"][keep], t["id"][keep],
+                          t["data"][keep], strict=True))
+    plant = rows("plant")
+    assert len(plant) > 1000 and plant == rows("controller")
+
+
+def test_the_wire_keys_resolve_per_role_with_the_role_overriding() -> None:
+    from drivers.faults import Rogue, load_faults
+    wire = load_faults("error_frames=0.1,plant.error_frames=0.2,error_bit=end,"
+                       "controller.error_bit=40,plant.bus_off=1s:10ms,"
+                       "rogue=0x050:200us@2s:1s,plant.ids=ENCODER_L", None).wire
+    assert wire.error_frames == {"plant": 0.2, "controller": 0.1}
+    assert wire.error_bit == {"plant": "end", "controller": 40}
+    assert wire.bus_off == {"plant": ((1.0, 0.01),)}
+    assert wire.rogue is not None and wire.rogue.period_s == pytest.approx(200e-6)
+    assert wire.rogue == Rogue(0x050, wire.rogue.period_s, 2.0, 1.0)
+    assert wire.selects("plant", 0x181) and not wire.selects("plant", 0x182)
+    assert wire.selects("controller", 0x080)  # default: the periodic frames
+    table = load_faults(None, {"rogue": "0x001@1s", "plant": {"bus_off": ["1s:1ms", "2s"]}})
+    assert table.wire.bus_off["plant"] == ((1.0, 0.001), (2.0, float("inf")))
