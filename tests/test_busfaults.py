@@ -45,6 +45,7 @@ RUNS = {
     "starve": ("1.0", "rogue=0x001@0.3s", (), 3),
     "blackout": ("0.8", "rogue=0x001@0.3s:0.15s", (), 0),
     "low": ("0.5", "rogue=0x190:250us@0.1s", ("--log-frames",), 0),
+    "controller_off": ("0.8", "controller.bus_off=0.3s:0.15s", (), 0),
 }
 
 
@@ -120,6 +121,21 @@ def test_a_bus_off_window_drives_the_plant_to_bus_off_and_back(runs: dict[str, P
     for a in off:
         later = back[wire["t"][back] > wire["t"][a]]
         assert wire["t"][later[0]] - wire["t"][a] >= 128 * 11 * BIT - 1e-12
+
+
+def test_a_controller_in_bus_off_sends_no_sync_and_no_torque(runs: dict[str, Path]) -> None:
+    """150 ms of a controller driven to bus-off again and again: the plant gets no SYNC (no
+    sample: a gap in /plant/truth), the drives no torque (their 100 ms watchdog)."""
+    folder = runs["controller_off"]
+    s = stats(folder)
+    figures = s["bus_timing"]["faults"]
+    assert figures["nodes"]["controller"]["bus_off_episodes"] == figures["bus_off_episodes"] > 1
+    assert figures["nodes"]["controller"]["state"] == "active"  # recovered after the window
+    assert 140 <= s["missing_sensor_cycles"] <= 160
+    truth = read_topic_table(folder / "plant.mcap", "/plant/truth")
+    assert np.max(np.diff(truth["t_plant"])) > 0.1
+    assert {"drive_left.watchdog", "drive_right.watchdog"} <= set(
+        read_topic_table(folder / "plant.mcap", "/events")["name"])
 
 
 def test_the_same_seed_gives_byte_identical_logs_with_wire_faults(
