@@ -23,6 +23,12 @@ model times; :meth:`Wire.settle` places them on the wire. The rules (ISO 11898-1
 Ties that the wire cannot have (two nodes offering the same identifier: a real bus would see
 an error) are broken by node name and the node's own order, so that the model is a function
 of the frames alone.
+
+With ``faults`` (a :class:`drivers.wirefaults.WireFaultModel`) an attempt may be destroyed
+(an error frame, then it re-arbitrates), a node's confinement decides when it may start
+(suspend transmission, bus-off), a frame may be lost (bus-off, overwritten by its node's
+next one with the same identifier) and a rogue node takes part: :meth:`Wire.place_one` then
+returns None for an arbitration that delivered nothing.
 """
 
 from __future__ import annotations
