@@ -3,10 +3,13 @@ rogue node, on the pure wire model (deterministic, no processes)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.bustime import frame_bits
 from drivers.faults import Rogue, WireFaults
@@ -197,3 +200,37 @@ def test_the_same_seed_gives_the_same_errors() -> None:
         return [f.start_s for f in schedule(
             [Queued("plant", k * 1e-4, msg(0x181)) for k in range(50)], faults=model)]
     assert run(3) == run(3) != run(4)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["plant", "controller"]), st.integers(0, 3000),
+                          st.integers(1, 0x7FF), st.binary(max_size=8)),
+                min_size=1, max_size=20),
+       st.floats(0.0, 0.6), st.sampled_from(["crc", "end", "random", 5, 200]),
+       st.none() | st.tuples(st.integers(0, 0x7FF), st.none() | st.integers(50, 400),
+                             st.integers(0, 2000), st.integers(1, 3000)),
+       st.integers(0, 3))
+def test_any_faulty_wire_carries_one_thing_at_a_time_and_accounts_for_every_frame(
+        frames: list[tuple[str, int, int, bytes]], p: float, where: str | int,
+        rogue: tuple[int, int | None, int, int] | None, seed: int) -> None:
+    """Whatever the errors and the rogue: delivered frames and destroyed attempts never
+    overlap, and each of the rig's frames is delivered once or lost once."""
+    config = WireFaults(error_frames={"plant": p, "controller": p / 2},
+                        error_bit={"plant": where, "controller": where},
+                        ids={"plant": frozenset(range(0x800)),
+                             "controller": frozenset(range(0x800))},
+                        rogue=None if rogue is None else Rogue(
+                            rogue[0], None if rogue[1] is None else rogue[1] * 1e-6,
+                            rogue[2] * 1e-6, rogue[3] * 1e-6))
+    model = WireFaultModel(config, seed=seed)
+    queued = [Queued(node, t * 1e-6, msg(i, data), n)
+              for n, (node, t, i, data) in enumerate(frames)]
+    placed = schedule(queued, faults=model)
+    events = model.take_events()
+    spans = sorted([(f.start_s, f.idle_s) for f in placed]
+                   + [(e.start_s, e.idle_s) for e in events if e.kind == "error"])
+    for (_, idle), (start, _) in itertools.pairwise(spans):
+        assert start >= idle - 1e-12
+    rig = [id(f.msg) for f in placed if f.node != "rogue"]
+    lost = [id(e.msg) for e in events if e.kind == "lost" and e.node != "rogue"]
+    assert sorted(rig + lost) == sorted(id(q.msg) for q in queued)
