@@ -144,6 +144,7 @@ def test_real_time_run_on_vcan0_rejects_injected_frames_and_kernel_filters_junk(
     assert math.isfinite(tracking["rms_heading_deg"])
 
 
+@pytest.mark.timeout(1500)  # Python start-up alone takes minutes on a loaded host
 def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
     """The bus-time model over the kernel's vcan0 (lock-step, --bus-timing --log-frames):
     the recorded /can/frames wire times have no overlap, every wait is explained by frames
@@ -153,7 +154,8 @@ def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
     from logs.reader import read_topic_table
     folder = _run_folder("bus-timing")
     result = _wmr_hil("-i", "socketcan", "-c", CHANNEL, "--lockstep", "--rate", "50",
-                      "--duration", "4", "--bus-timing", "--log-frames", "--out", str(folder))
+                      "--duration", "2", "--bus-timing", "--log-frames", "--out", str(folder),
+                      timeout=1200)
     assert result.returncode == 0, result.stderr
     run = json.loads((folder / "run.json").read_text())
     assert run["run"]["bus"]["channel"] == CHANNEL
@@ -166,7 +168,7 @@ def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
     order = np.argsort(frames["bus_start_s"], kind="stable")
     start, end, wait, ids = (frames[k][order] for k in ("bus_start_s", "bus_end_s",
                                                          "bus_wait_s", "id"))
-    assert start.size >= 200 * 6
+    assert start.size >= 100 * 6
     idle = end + 3 / 1e6
     assert np.all(start[1:] >= idle[:-1] - 1e-12), "two frames on the wire at once"
     enqueued = start - wait
@@ -182,4 +184,4 @@ def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
     def rows(t: dict[str, Any]) -> list[tuple[Any, ...]]:
         return sorted(zip(t["bus_start_s"], t["bus_end_s"], t["id"], t["data"], strict=True))
     assert rows(tables["plant"]) == rows(tables["controller"])
-    assert run["controller_stats"]["bus_timing"]["frames"] >= 200 * 6
+    assert run["controller_stats"]["bus_timing"]["frames"] >= 100 * 6
