@@ -149,7 +149,8 @@ def test_the_same_seed_gives_byte_identical_logs_with_wire_faults(
 def test_a_rogue_at_id_1_starves_sync_and_the_controller_stops_safely(
         runs: dict[str, Path]) -> None:
     """From 0.3 s no SYNC wins arbitration: the plant never sees one, the controller gets
-    no sensor frames, its watchdog trips 250 ms later (exit 3); its E-stop (id 0) wins."""
+    no sensor frames, its watchdog trips 250 ms later (exit 3). (Its E-stop has the rogue's identifier,
+    0x001: the model's tie-break lets it go.)"""
     s = stats(runs["starve"])
     assert s["exit_reason"] == "sensor watchdog"
     assert s["missing_sensor_cycles"] == 250
