@@ -147,8 +147,13 @@ def test_real_time_run_on_vcan0_rejects_injected_frames_and_kernel_filters_junk(
 @pytest.mark.timeout(1500)  # Python start-up alone takes minutes on a loaded host
 def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
     """The bus-time model over the kernel's vcan0 (lock-step, --bus-timing --log-frames):
-    the recorded /can/frames wire times have no overlap, every wait is explained by frames
-    on the wire that won arbitration, and both nodes recorded the same wire."""
+    the recorded /can/frames wire times have no overlap and every wait is explained by
+    frames on the wire that won arbitration, in each node's record.
+
+    Not asserted: that both nodes recorded the same wire. Under emulation they do not: a
+    heartbeat the plant sent during the handshake, before it saw SYNC 0, reaches the
+    controller after it sent SYNC 0, so the controller times it and the plant does not
+    (docs/bus-timing.md §4); and the plant stops before the controller's last frames."""
     import numpy as np
 
     from logs.reader import read_topic_table
@@ -164,7 +169,15 @@ def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
         table = read_topic_table(folder / f"{process}.mcap", "/can/frames")
         keep = np.isfinite(table["bus_start_s"])
         tables[process] = {k: np.asarray(v)[keep] for k, v in table.items()}
-    frames = tables["plant"]
+    for frames in tables.values():
+        _check_wire(frames)
+    assert run["controller_stats"]["bus_timing"]["frames"] >= 100 * 6
+
+
+def _check_wire(frames: dict[str, Any]) -> None:
+    """No two frames on the wire at once; from hand-over to SOF the wire was busy without a
+    gap, with frames of a lower identifier (or the node's own earlier one)."""
+    import numpy as np
     order = np.argsort(frames["bus_start_s"], kind="stable")
     start, end, wait, ids = (frames[k][order] for k in ("bus_start_s", "bus_end_s",
                                                          "bus_wait_s", "id"))
@@ -180,8 +193,3 @@ def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
             assert start[j] <= covered + 1e-12, "an idle gap while a frame waited"
             covered = max(covered, idle[j])
         assert covered >= start[i] - 1e-12
-
-    def rows(t: dict[str, Any]) -> list[tuple[Any, ...]]:
-        return sorted(zip(t["bus_start_s"], t["bus_end_s"], t["id"], t["data"], strict=True))
-    assert rows(tables["plant"]) == rows(tables["controller"])
-    assert run["controller_stats"]["bus_timing"]["frames"] >= 100 * 6
