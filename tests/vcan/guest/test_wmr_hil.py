@@ -142,3 +142,54 @@ def test_real_time_run_on_vcan0_rejects_injected_frames_and_kernel_filters_junk(
     assert tracking["cycles_joined"] > 0
     assert math.isfinite(tracking["rms_position_m"])
     assert math.isfinite(tracking["rms_heading_deg"])
+
+
+@pytest.mark.timeout(1500)  # Python start-up alone takes minutes on a loaded host
+def test_lockstep_bus_timing_run_on_vcan0_records_an_explained_wire() -> None:
+    """The bus-time model over the kernel's vcan0 (lock-step, --bus-timing --log-frames):
+    the recorded /can/frames wire times have no overlap and every wait is explained by
+    frames on the wire that won arbitration, in each node's record.
+
+    Not asserted: that both nodes recorded the same wire. Under emulation they do not: a
+    heartbeat the plant sent during the handshake, before it saw SYNC 0, reaches the
+    controller after it sent SYNC 0, so the controller times it and the plant does not
+    (docs/bus-timing.md §4); and the plant stops before the controller's last frames."""
+    import numpy as np
+
+    from logs.reader import read_topic_table
+    folder = _run_folder("bus-timing")
+    result = _wmr_hil("-i", "socketcan", "-c", CHANNEL, "--lockstep", "--rate", "50",
+                      "--duration", "2", "--bus-timing", "--log-frames", "--out", str(folder),
+                      timeout=1200)
+    assert result.returncode == 0, result.stderr
+    run = json.loads((folder / "run.json").read_text())
+    assert run["run"]["bus"]["channel"] == CHANNEL
+    tables = {}
+    for process in ("plant", "controller"):
+        table = read_topic_table(folder / f"{process}.mcap", "/can/frames")
+        keep = np.isfinite(table["bus_start_s"])
+        tables[process] = {k: np.asarray(v)[keep] for k, v in table.items()}
+    for frames in tables.values():
+        _check_wire(frames)
+    assert run["controller_stats"]["bus_timing"]["frames"] >= 100 * 6
+
+
+def _check_wire(frames: dict[str, Any]) -> None:
+    """No two frames on the wire at once; from hand-over to SOF the wire was busy without a
+    gap, with frames of a lower identifier (or the node's own earlier one)."""
+    import numpy as np
+    order = np.argsort(frames["bus_start_s"], kind="stable")
+    start, end, wait, ids = (frames[k][order] for k in ("bus_start_s", "bus_end_s",
+                                                         "bus_wait_s", "id"))
+    assert start.size >= 100 * 6
+    idle = end + 3 / 1e6
+    assert np.all(start[1:] >= idle[:-1] - 1e-12), "two frames on the wire at once"
+    enqueued = start - wait
+    for i in np.flatnonzero(wait > 1e-12):
+        during = (start < start[i]) & (idle > enqueued[i] + 1e-12)
+        assert np.all(ids[during & (start >= enqueued[i] - 1e-12)] <= ids[i])
+        covered = enqueued[i]
+        for j in np.flatnonzero(during):
+            assert start[j] <= covered + 1e-12, "an idle gap while a frame waited"
+            covered = max(covered, idle[j])
+        assert covered >= start[i] - 1e-12
