@@ -120,7 +120,7 @@ def test_sync_of_the_native_protocol_is_68_bits_with_seq_zero() -> None:
     assert frame_bits(0x080, b"\x00\x00").bits == 68 == ref_classic(0x080, b"\x00\x00")[0]
 
 
-# -- the native and ODrive frame sets, at minimum and maximum stuffing ----------------------
+# -- the native, ODrive and CiA 402 frame sets, at minimum and maximum stuffing ------------
 
 NATIVE = [(f.name, f.frame_id, f.length) for f in protocol.FRAMES]
 #: ODrive CANSimple: (node << 5) | cmd, 8 data bytes (Set_Input_Torque 0x0E, encoder 0x09,
@@ -129,7 +129,20 @@ ODRIVE = [(f"odrive {node} cmd {cmd:#x}", (node << 5) | cmd, 8)
           for node in (0, 1) for cmd in (0x01, 0x09, 0x0E)]
 
 
-@pytest.mark.parametrize(("name", "can_id", "length"), NATIVE + ODRIVE)
+#: CiA 402 over the CiA 301 pre-defined connection set (docs/cia402.md), nodes 1 and 2:
+#: NMT (2 bytes), SYNC (DLC 0), EMCY (8), TPDO1 status (4), TPDO2 motion (8), RPDO1
+#: controlword + target torque (4), and the second axis of a dual-axis node (RPDO2 4,
+#: TPDO3 4, TPDO4 8), SDO both ways (8), heartbeat (1)
+CIA402 = [("cia402 NMT", 0x000, 2), ("cia402 SYNC", 0x080, 0)] + [
+    (f"cia402 node {node} {kind}", base + node, length)
+    for node in (1, 2)
+    for kind, base, length in (("EMCY", 0x080, 8), ("TPDO1", 0x180, 4), ("TPDO2", 0x280, 8),
+                               ("TPDO3", 0x380, 4), ("TPDO4", 0x480, 8), ("RPDO1", 0x200, 4),
+                               ("RPDO2", 0x300, 4), ("SDO tx", 0x580, 8),
+                               ("SDO rx", 0x600, 8), ("heartbeat", 0x700, 1))]
+
+
+@pytest.mark.parametrize(("name", "can_id", "length"), NATIVE + ODRIVE + CIA402)
 def test_every_frame_kind_at_min_and_max_stuffing_matches_the_literal_count(
         name: str, can_id: int, length: int) -> None:
     low, high = stuffing_extremes(can_id, length, passes=1)
@@ -137,6 +150,7 @@ def test_every_frame_kind_at_min_and_max_stuffing_matches_the_literal_count(
         bits, stuffing = ref_classic(can_id, data)
         model = frame_bits(can_id, data)
         assert (model.bits, model.stuff_bits) == (bits, stuffing), data.hex()
+        assert model.duration_s(1e6) == pytest.approx(bits * 1e-6)
     assert frame_bits(can_id, low).stuff_bits <= frame_bits(can_id, high).stuff_bits
     msg = can.Message(arbitration_id=can_id, data=high, is_extended_id=False)
     assert frame_bits_of(msg) == frame_bits(can_id, high)
