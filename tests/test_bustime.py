@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import protocol
+from drivers.backends.cia402 import codec as cia402
 from drivers.bustime import (
     FD_LENGTHS,
     frame_bit_string,
@@ -129,17 +130,22 @@ ODRIVE = [(f"odrive {node} cmd {cmd:#x}", (node << 5) | cmd, 8)
           for node in (0, 1) for cmd in (0x01, 0x09, 0x0E)]
 
 
-#: CiA 402 over the CiA 301 pre-defined connection set (docs/cia402.md), nodes 1 and 2:
-#: NMT (2 bytes), SYNC (DLC 0), EMCY (8), TPDO1 status (4), TPDO2 motion (8), RPDO1
-#: controlword + target torque (4), and the second axis of a dual-axis node (RPDO2 4,
-#: TPDO3 4, TPDO4 8), SDO both ways (8), heartbeat (1)
-CIA402 = [("cia402 NMT", 0x000, 2), ("cia402 SYNC", 0x080, 0)] + [
-    (f"cia402 node {node} {kind}", base + node, length)
+#: CiA 402 over the CiA 301 pre-defined connection set (drivers.backends.cia402.codec), nodes
+#: 1 and 2: NMT, SYNC (DLC 0), EMCY, RPDO1 and TPDO1/TPDO2, the second axis of a dual-axis
+#: node (RPDO2, TPDO3, TPDO4), SDO both ways (8 bytes) and the heartbeat (1 byte: the state)
+CIA402 = [("cia402 NMT", cia402.NMT_ID, cia402.NMT_COMMAND.size),
+          ("cia402 SYNC", cia402.SYNC_ID, 0)] + [
+    (f"cia402 node {node} {kind}", can_id, length)
     for node in (1, 2)
-    for kind, base, length in (("EMCY", 0x080, 8), ("TPDO1", 0x180, 4), ("TPDO2", 0x280, 8),
-                               ("TPDO3", 0x380, 4), ("TPDO4", 0x480, 8), ("RPDO1", 0x200, 4),
-                               ("RPDO2", 0x300, 4), ("SDO tx", 0x580, 8),
-                               ("SDO rx", 0x600, 8), ("heartbeat", 0x700, 1))]
+    for kind, can_id, length in (
+        ("EMCY", cia402.emcy_id(node), cia402.EMCY.size),
+        *((f"RPDO{axis + 1}", cia402.rpdo_id(cia402.pdo_layout(axis).rpdo, node),
+           cia402.RPDO_CYCLIC.size) for axis in (0, 1)),
+        *((f"TPDO{n}", cia402.tpdo_id(n, node), struct.size) for axis in (0, 1)
+          for n, struct in zip(cia402.pdo_layout(axis).tpdos,
+                               (cia402.TPDO_STATUS, cia402.TPDO_MOTION))),
+        ("SDO tx", cia402.sdo_tx_id(node), 8), ("SDO rx", cia402.sdo_rx_id(node), 8),
+        ("heartbeat", cia402.heartbeat_id(node), 1))]
 
 
 @pytest.mark.parametrize(("name", "can_id", "length"), NATIVE + ODRIVE + CIA402)
