@@ -55,7 +55,7 @@ from drivers.bus import FrameBus
 from drivers.cli import STOP_POLL_S
 from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.motor import WHEELS, WheelSample
-from drivers.protocol import EstopReason, NodeId, NodeState
+from drivers.protocol import EstopReason, NodeId
 from drivers.realtime import DurationHistogram
 from drivers.robot import RobotDescription
 from logs.schemas import line_strip_scene
@@ -218,7 +218,8 @@ class ControllerNode:
         self.safety = safety or SafetyLimits()
         self.progress = progress
         self.drives = make_driver(drives, self.bus.send, description, lockstep=lockstep,
-                                  events=self._drive_event, status=self._drive_status)
+                                  events=self._drive_event, status=self._drive_status,
+                                  period_s=period_s)
         #: the drives sample on SYNC (native); otherwise they stream on their own clock
         self.synchronous = self.drives.synchronous
         self.drive_ids = self.drives.accepted_ids
@@ -315,7 +316,7 @@ class ControllerNode:
     def _ahead(self, k: int) -> tuple[Reference, can.Message | None]:
         """Cycle ``k``'s reference and SYNC frame (synchronous drives), made in the slack of
         the cycle before."""
-        sync = codec.make_message("SYNC", {"seq": k & 0xFFFF}) if self.synchronous else None
+        sync = self.drives.sync_frame(k)
         ref = self.trajectory.sample(k * self.period_s)
         self.law.prepare(ref)
         return ref, sync
@@ -478,7 +479,7 @@ class ControllerNode:
                     else self.clock.wait_until(deadline, receive_now))
             t_sync = time.perf_counter()
             if sync is not None:
-                self.bus.send(sync)
+                self.drives.send_sync(k, sync)
             if self.stats.first_sync_wall is None:
                 self.stats.first_sync_wall = time.time()
             if self.synchronous:
@@ -499,10 +500,10 @@ class ControllerNode:
             cmd = self._command(law_wheels, law_angles, est, ref)
             sent = self.drives.command(cmd.tau1, cmd.tau2)
             t_done = time.perf_counter()
-            if sync is not None and k >= next_heartbeat:  # after the torques, off their path
-                self.bus.send(codec.make_message("HEARTBEAT_CONTROLLER", {
-                    "state": int(NodeState.ARMED if self.armed else NodeState.DISARMED),
-                    "error": 0, "counter": (k // hb_every) & 0xFF}))
+            if k >= next_heartbeat:  # after the torques, off their path
+                heartbeat = self.drives.host_heartbeat(self.armed, (k // hb_every) & 0xFF)
+                if heartbeat is not None:
+                    self.bus.send(heartbeat)
                 next_heartbeat = k - k % hb_every + hb_every
             if self.fixes or self.estimator.catching_up:
                 # delayed pose fixes: absorbed after the torques are out, the re-propagation

@@ -124,6 +124,9 @@ class MotorDriver(abc.ABC):
         The robot description; ``drives.torque_limit_Nm`` bounds every command.
     lockstep
         The run's clock is lock-step (synchronous back-ends only).
+    period_s
+        The control period [s], for drives that are told it (e.g. a CiA 402 drive's
+        0x1006 communication cycle period); None: not known.
     events
         Receives the driver's events (clipping, EMCY, ...) for ``/events``.
     status
@@ -155,12 +158,14 @@ class MotorDriver(abc.ABC):
 
     def __init__(self, send: SendFrame, description: RobotDescription, *,
                  lockstep: bool = False, events: EventSink | None = None,
-                 status: StatusSink | None = None) -> None:
+                 status: StatusSink | None = None, period_s: float | None = None) -> None:
         if lockstep and not self.synchronous:
             raise ConfigError(self.lockstep_refusal())
         self._send = send
         self.description = description
         self.lockstep = lockstep
+        #: the control period [s]; None: not known
+        self.period_s = period_s
         self._events = events
         self._status = status
         #: wheel torque limit, symmetric [N m]
@@ -304,6 +309,25 @@ class MotorDriver(abc.ABC):
     def begin_cycle(self, seq: int) -> None:
         """Start control cycle ``seq`` (unwrapped)."""
         self.seq = seq
+
+    def sync_frame(self, seq: int) -> can.Message | None:
+        """Cycle ``seq``'s SYNC frame, made ahead (in the slack of the cycle before); None
+        for asynchronous drives, which get no SYNC (the default)."""
+        return None
+
+    def send_sync(self, seq: int, frame: can.Message) -> None:
+        """Send cycle ``seq``'s SYNC ``frame`` (:meth:`sync_frame`): the cycle's samples
+        are those the drives take on it."""
+        self._send(frame)
+
+    def host_heartbeat(self, armed: bool, counter: int) -> can.Message | None:
+        """The controller's own heartbeat frame, sent about every 100 ms after a cycle's
+        torques, if the drives' protocol has one (default: None).
+
+        :param armed: the drives are armed
+        :param counter: heartbeats sent so far, modulo 256
+        """
+        return None
 
     @abc.abstractmethod
     def wheel_samples(self) -> tuple[WheelSample | None, WheelSample | None]:

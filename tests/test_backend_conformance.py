@@ -9,9 +9,10 @@ here names a back-end; what differs between them comes from the back-end class
 Each back-end's host side (:class:`drivers.motor.MotorDriver`) talks over a real python-can
 bus (host-local ``udp_multicast``, a port per test) to its emulated drives, the plant process
 ``wmr-plant --drives <name>`` (real time). A synchronous back-end's drives answer SYNC, which
-the suite sends as the controller does. Behaviour only; the one bound, zero torque within the
-watchdog plus one period after the host is killed, is read on the plant's own clock from its
-log, as tests/test_kill.py does for the native drives.
+the suite sends as the controller does (the back-end's own SYNC frame,
+:meth:`~drivers.motor.MotorDriver.sync_frame`). Behaviour only; the one bound, zero torque
+within the watchdog plus one period after the host is killed, is read on the plant's own
+clock from its log, as tests/test_kill.py does for the native drives.
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ import can
 import numpy as np
 import pytest
 
-from drivers import codec
 from drivers.backends import backend_names, driver_class, make_driver
 from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
 from drivers.motor import MotorDriver
@@ -83,7 +83,7 @@ class Host:
         self.bus = HostLocalMulticastBus(DEFAULT_GROUP, port=port)
         self.events: list[tuple[str, str, str]] = []
         self.driver: MotorDriver = make_driver(
-            name, self.bus.send, description,
+            name, self.bus.send, description, period_s=PERIOD_S,
             events=lambda level, name, text: self.events.append((level, name, text)))
         self.k = 0
         self._t0 = time.perf_counter()
@@ -110,8 +110,9 @@ class Host:
         if self.k == 0 or time.perf_counter() > self._t0 + (self.k + 5) * PERIOD_S:
             self._t0 = time.perf_counter() - self.k * PERIOD_S  # (re)start the schedule
         self.driver.begin_cycle(self.k)
-        if self.driver.synchronous:
-            self.bus.send(codec.make_message("SYNC", {"seq": self.k & 0xFFFF}))
+        sync = self.driver.sync_frame(self.k)
+        if sync is not None:
+            self.driver.send_sync(self.k, sync)
             deadline = time.perf_counter() + 0.2
             while not self.driver.samples_complete() and time.perf_counter() < deadline:
                 self.pump(0.001)

@@ -68,7 +68,8 @@ def test_the_shipped_backends_are_registered_through_the_entry_point_group() -> 
 
 def test_a_third_party_backend_is_found_and_a_broken_one_breaks_only_itself(
         third_party: Path) -> None:
-    assert set(backend_names()) == {"native", "odrive", "missing", "raising", "wrong", "extra"}
+    assert set(backend_names()) == {"native", "odrive", "cia402", "missing", "raising", "wrong",
+                                    "extra"}
     assert backend_names()[0] == "native"
     assert driver_class("extra").name == "extra"
     for name, text in (("missing", "No module named 'wmr_no_such_module'"),

@@ -164,10 +164,12 @@ def test_native_faults_are_named_and_a_faulted_drive_stops_the_run() -> None:
 
 
 def test_unknown_backend_is_a_config_error() -> None:
-    with pytest.raises(ConfigError, match="expected --drives to be one of native, odrive"):
-        driver_class("cia402")
-    assert backend_names()[0] == "native" and {"native", "odrive"} <= set(backend_names())
-    assert set(BUILTIN) == {"native", "odrive"}
+    with pytest.raises(ConfigError, match="expected --drives to be one of native, cia402, "
+                       "odrive, but got 'canopen'"):
+        driver_class("canopen")
+    assert backend_names()[0] == "native"
+    assert {"native", "odrive", "cia402"} <= set(backend_names())
+    assert set(BUILTIN) == {"native", "odrive", "cia402"}
 
 
 def test_a_backend_is_imported_only_when_asked_for() -> None:

@@ -10,7 +10,7 @@ and what it reports in run.json (:meth:`MotorDriver.report`).
 Back-ends are registered by name in the entry-point group :data:`GROUP`
 (``[project.entry-points."wmr_hil.drives"]`` in pyproject.toml, as python-can's
 ``can.interface``), so that a third-party distribution adds one without editing this
-repository. The two shipped here are also listed in :data:`BUILTIN`, as python-can lists its
+repository. The ones shipped here are also listed in :data:`BUILTIN`, as python-can lists its
 own in ``can.interfaces.BACKENDS``: a source checkout whose installed metadata is stale
 still finds them. A back-end is imported only when asked for (:func:`driver_class`), so one
 that fails to import breaks only itself.
@@ -39,6 +39,7 @@ GROUP = "wmr_hil.drives"
 BUILTIN: Mapping[str, str] = MappingProxyType({
     "native": "drivers.backends.native:NativeDrives",
     "odrive": "drivers.backends.odrive:ODriveDrives",
+    "cia402": "drivers.backends.cia402:Cia402Drives",
 })
 #: The default back-end (``--drives``).
 DEFAULT = "native"
@@ -90,14 +91,15 @@ def driver_class(name: str) -> type[MotorDriver]:
 
 def make_driver(name: str, send: SendFrame, description: RobotDescription, *,
                 lockstep: bool = False, events: EventSink | None = None,
-                status: StatusSink | None = None) -> MotorDriver:
+                status: StatusSink | None = None, period_s: float | None = None
+                ) -> MotorDriver:
     """Create the host side of back-end ``name`` (see :class:`~drivers.motor.MotorDriver`
     for the parameters).
 
     :raises ConfigError: as :func:`driver_class` and the back-end's constructor
     """
     return driver_class(name)(send, description, lockstep=lockstep, events=events,
-                              status=status)
+                              status=status, period_s=period_s)
 
 
 def plant_personality(name: str) -> Callable[..., int]:

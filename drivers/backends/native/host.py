@@ -73,8 +73,9 @@ class NativeDrives(MotorDriver):
 
     def __init__(self, send: SendFrame, description: RobotDescription, *,
                  lockstep: bool = False, events: EventSink | None = None,
-                 status: StatusSink | None = None) -> None:
-        super().__init__(send, description, lockstep=lockstep, events=events, status=status)
+                 status: StatusSink | None = None, period_s: float | None = None) -> None:
+        super().__init__(send, description, lockstep=lockstep, events=events, status=status,
+                         period_s=period_s)
         self._decoder = codec.FrameDecoder(ACCEPTED_FRAMES)
         self.rejected = self._decoder.rejected
         self._rad_per_count = description.encoder.rad_per_count
@@ -140,6 +141,16 @@ class NativeDrives(MotorDriver):
         super().begin_cycle(seq)
         for old in [s for s in self._pending if s < seq]:
             del self._pending[old]
+
+    def sync_frame(self, seq: int) -> can.Message:
+        """The native SYNC, with the cycle's 16-bit ``seq``."""
+        return codec.make_message("SYNC", {"seq": seq & 0xFFFF})
+
+    def host_heartbeat(self, armed: bool, counter: int) -> can.Message:
+        """``HEARTBEAT_CONTROLLER``: ARMED or DISARMED, no error bits."""
+        return codec.make_message("HEARTBEAT_CONTROLLER", {
+            "state": int(NodeState.ARMED if armed else NodeState.DISARMED), "error": 0,
+            "counter": counter & 0xFF})
 
     def wheel_samples(self) -> tuple[WheelSample | None, WheelSample | None]:
         """The ENCODER_L/R samples tagged with the current cycle's seq."""

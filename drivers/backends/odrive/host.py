@@ -146,8 +146,9 @@ class ODriveDrives(MotorDriver):
 
     def __init__(self, send: SendFrame, description: RobotDescription, *,
                  lockstep: bool = False, events: EventSink | None = None,
-                 status: StatusSink | None = None) -> None:
-        super().__init__(send, description, lockstep=lockstep, events=events, status=status)
+                 status: StatusSink | None = None, period_s: float | None = None) -> None:
+        super().__init__(send, description, lockstep=lockstep, events=events, status=status,
+                         period_s=period_s)
         spec = description.drives
         settings: ODriveSettings = self.settings_of(description)
         #: the CANSimple codec of the configured protocol
