@@ -9,20 +9,21 @@ the robot description's ``[drives]``.
 * **set-up** (the first :meth:`Cia402Drives.arm`, and after a node booted again): per node,
   NMT reset communication and the wait for its boot-up; then by SDO (``canopen``'s client,
   against the drives' EDS): 0x1000 device type and 0x1018 identity checked against the EDS,
-  0x1006 communication cycle period = the control period, 0x1017 producer heartbeat time,
-  the PDOs it does not use disabled and the cyclic ones of :func:`codec.pdo_layout` mapped
-  (COB-ID invalid, transmission type 1, RPDO event timer = the command watchdog, mapping
-  count 0, entries, count, COB-ID valid), 0x6060 = 10 checked in 0x6061, 0x6076 motor
-  rated torque and 0x608F position encoder resolution read; then NMT start. A drive that
-  aborts a transfer is refused in one line naming the object and the abort
-  (:class:`~drivers.errors.ConfigError`, exit status 2). canopen's ``Network`` does not own
-  the bus: its ``bus`` is a queue that the caller's thread empties onto ours, and received
-  frames reach it (``network.notify``) from :meth:`Cia402Drives.handle` while the SDO
-  client, which blocks, runs in a worker thread.
-* **arm**: the CiA 402 state machine through the cyclic RPDO's controlword (fault reset on
-  a rising bit 7, disable voltage out of quick stop, shutdown, switch on, enable operation),
-  each followed by a SYNC so that the synchronous RPDO takes effect and the TPDOs answer;
-  armed once every axis reports Operation enabled.
+  0x1005 COB-ID SYNC, 0x1006 communication cycle period = the control period, 0x1017
+  producer heartbeat time, the PDOs it does not use disabled and the cyclic ones of
+  :func:`codec.pdo_layout` mapped (COB-ID invalid, transmission type 1, RPDO event timer =
+  the command watchdog, mapping count 0, entries, count, COB-ID valid), 0x6060 = 10
+  checked in 0x6061, 0x6076 motor rated torque and 0x608F position encoder resolution
+  read. A drive that aborts a transfer is refused in one line naming the object and the
+  abort (:class:`~drivers.errors.ConfigError`, exit status 2). canopen's ``Network`` does
+  not own the bus: its ``bus`` is a queue that the caller's thread empties onto ours, and
+  received frames reach it (``network.notify``) from :meth:`Cia402Drives.handle`, while the
+  SDO client, which blocks, runs in a worker thread.
+* **arm**: NMT start (confirmed by the heartbeat), then the CiA 402 state machine by SDO:
+  0x6040 controlword written (fault reset on a rising bit 7, disable voltage out of quick
+  stop, shutdown, switch on, enable operation), 0x6041 statusword read back, until every
+  axis is in Operation enabled. No SYNC goes out before the controller's first cycle: the
+  drives number the SYNCs as cycles (the logs join on them).
 * **every cycle** (no SDO, no canopen object): the controller sends the SYNC
   (:meth:`Cia402Drives.sync_frame`, DLC 0); the drives sample on it and answer with their
   TPDOs (statusword and torque actual; position and velocity actual), decoded with
@@ -103,6 +104,7 @@ _TOWARDS_ENABLED = {
     State.FAULT_REACTION_ACTIVE: Command.DISABLE_VOLTAGE,
 }
 _CW = {cmd: objects.controlword_of(cmd) for cmd in Command}
+_FAULTED = (State.FAULT, State.FAULT_REACTION_ACTIVE)
 
 
 def node_frame_ids(node: int, layout: str) -> dict[str, int]:
@@ -275,7 +277,6 @@ class Cia402Drives(MotorDriver):
         self._network: canopen.Network | None = None
         #: the E-stop sent (kept until the next arm), if any
         self._estop: EstopReason | None = None
-        self._status_at_arm: list[int] = [0, 0]
 
     # -- what the rest of the rig knows of the back-end -------------------------------------
 
@@ -373,25 +374,29 @@ class Cia402Drives(MotorDriver):
 
     def _on_status(self, axis: _Axis, msg: can.Message) -> None:
         statusword, torque = codec.TPDO_STATUS.unpack_from(msg.data)
+        axis.torque_permille = torque
+        axis.status_count += 1
+        axis.status_seq = self._cycle
+        previous = axis.state
+        self._set_state(axis, statusword)
+        if axis.state is not previous:
+            level = ("ERROR" if axis.state in (State.FAULT, State.FAULT_REACTION_ACTIVE)
+                     else "INFO")
+            self._event(level, "drive_state", f"{axis.label}: {self._state_name(axis)} "
+                        f"(statusword {statusword:#06x})")
+
+    def _set_state(self, axis: _Axis, statusword: int) -> None:
+        """The state ``statusword`` reports (a TPDO's, or read by SDO at arm)."""
         try:
             state: State | None = objects.state_of(statusword)
         except ValueError:
             state = None
-        axis.statusword, axis.torque_permille = statusword, torque
-        axis.status_count += 1
-        axis.status_seq = self._cycle
-        previous, axis.state = axis.state, state
+        previous, axis.statusword, axis.state = axis.state, statusword, state
         if self._estop is not None and state in (State.QUICK_STOP_ACTIVE,
                                                  State.SWITCH_ON_DISABLED):
             axis.estop_seen = True
-        if state is previous:
-            return
-        if previous in (State.FAULT, State.FAULT_REACTION_ACTIVE) and state not in (
-                State.FAULT, State.FAULT_REACTION_ACTIVE):
+        if previous in _FAULTED and state not in _FAULTED:
             self._node(axis).errors.clear()  # fault reset: what the EMCYs said is gone
-        level = "ERROR" if state in (State.FAULT, State.FAULT_REACTION_ACTIVE) else "INFO"
-        self._event(level, "drive_state", f"{axis.label}: {self._state_name(axis)} "
-                    f"(statusword {statusword:#06x})")
 
     def _on_heartbeat(self, node: _Node, msg: can.Message) -> None:
         state = msg.data[0] & 0x7F
@@ -533,46 +538,51 @@ class Cia402Drives(MotorDriver):
     # -- arm: set-up, then the state machine ---------------------------------------------
 
     def arm(self, pump: Callable[[float], None], timeout_s: float) -> None:
-        """Set the drives up if they need it, then enable them (see the module docstring).
+        """Set the drives up if they need it, start them (NMT), and enable them by SDO
+        (see the module docstring). No SYNC goes out: the drives count SYNCs as cycles.
 
+        :param timeout_s: how long the axes get to reach Operation enabled [s] (the set-up
+            has its own bounds, ``drives.cia402.sdo_timeout_s`` and ``boot_timeout_s``)
         :raises ConfigError: when a drive refuses a setting or does not match the EDS
-        :raises DriverFaultError: when a drive does not answer or enable in time
+        :raises DriverFaultError: when a drive does not answer or enable in time; the drives
+            are disarmed first, as they are when ``pump`` raises
         """
         self._estop = None
         for axis in self.axes:
             axis.estop_seen = False
-        if not all(node.configured for node in self.nodes):
-            self._set_up(pump)
-        else:
-            for node in self.nodes:
-                if node.nmt_state != NmtState.OPERATIONAL:
-                    self._send(self._nmt(NMT_START, node.node))
-        super().arm(pump, timeout_s)
+        try:
+            self._in_worker(pump, lambda sdos, stop: self._start(sdos, stop, timeout_s))
+        except BaseException:  # a refusal, a timeout, or a stop requested meanwhile
+            self._send_all(self._disarm_frames())
+            raise
+        self.armed = True
+        self._clipping = [False, False]
 
-    def _set_up(self, pump: Callable[[float], None]) -> None:
-        """Run :meth:`_configure` for every node in a worker thread; pump frames meanwhile."""
+    def _in_worker(self, pump: Callable[[float], None],
+                   job: Callable[[dict[int, _Sdo], threading.Event], None]) -> None:
+        """Run ``job`` (SDO transfers through canopen's client, which blocks) in a worker
+        thread while the caller's thread sends its frames and ``pump`` s ours."""
         import canopen
 
         outbox: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         network = canopen.Network(_QueuedBus(outbox))  # type: ignore[arg-type]
-        remotes = []
+        stop = threading.Event()
+        sdos = {}
         for node in self.nodes:
             remote = network.add_node(node.node, self.od)
             remote.sdo.RESPONSE_TIMEOUT = self.settings.sdo_timeout_s
-            remotes.append(remote)
-        stop = threading.Event()
+            sdos[node.node] = _Sdo(remote, node.label, self.od, self.settings, stop)
         failures: list[BaseException] = []
 
         def work() -> None:
             try:
-                for node, remote in zip(self.nodes, remotes):
-                    self._configure(node, remote, stop)
+                job(sdos, stop)
             except _Aborted:
                 pass
             except BaseException as error:  # noqa: BLE001 (raised on the caller's thread)
                 failures.append(error)
 
-        worker = threading.Thread(target=work, name="cia402-setup", daemon=True)
+        worker = threading.Thread(target=work, name="cia402-sdo", daemon=True)
         self._network = network
         worker.start()
         try:
@@ -594,22 +604,52 @@ class Cia402Drives(MotorDriver):
                 return
             self._send(msg)
 
-    def _configure(self, node: _Node, remote: canopen.RemoteNode, stop: threading.Event
-                   ) -> None:
-        """The set-up of one node (worker thread): see the module docstring."""
-        settings = self.settings
-        sdo = _Sdo(remote, node.label, self.od, settings, stop)
-        boots = node.boots
-        remote.nmt.send_command(NMT_RESET_COMMUNICATION)
-        deadline = time.monotonic() + settings.boot_timeout_s
-        while node.boots == boots:
+    def _start(self, sdos: dict[int, _Sdo], stop: threading.Event, timeout_s: float) -> None:
+        """Worker thread: set up the nodes that need it, NMT start them, enable the axes."""
+        for node in self.nodes:
+            sdo = sdos[node.node]
+            if not node.configured:
+                self._configure(node, sdo, stop)
+            if node.nmt_state != NmtState.OPERATIONAL:
+                self._nmt_start(node, sdo, stop)
+        deadline = time.monotonic() + timeout_s
+        for axis in self.axes:
+            self._enable(axis, sdos[axis.node], deadline, timeout_s)
+
+    def _nmt_start(self, node: _Node, sdo: _Sdo, stop: threading.Event) -> None:
+        """Worker thread: NMT start ``node``, and wait for a heartbeat saying OPERATIONAL."""
+        timeout_s = self.settings.boot_timeout_s
+        sdo.remote.nmt.send_command(NMT_START)
+
+        def started() -> bool:
+            return node.nmt_state == NmtState.OPERATIONAL
+
+        def failure() -> str:
+            return (f"CiA 402 {node.label} is not NMT OPERATIONAL {timeout_s:g} s after NMT "
+                    f"start: it reports {self._nmt_name(node.nmt_state)}")
+
+        self._wait(stop, started, timeout_s, failure)
+
+    @staticmethod
+    def _wait(stop: threading.Event, done: Callable[[], bool], timeout_s: float,
+              failure: Callable[[], str]) -> None:
+        """Worker thread: wait until ``done()`` (the caller's thread handles the frames)."""
+        deadline = time.monotonic() + timeout_s
+        while not done():
             if stop.is_set():
                 raise _Aborted
             if time.monotonic() > deadline:
-                raise DriverFaultError(
-                    f"CiA 402 {node.label} did not boot up within {settings.boot_timeout_s:g} "
-                    "s of NMT reset communication (drives.cia402.boot_timeout_s)")
+                raise DriverFaultError(failure())
             time.sleep(0.001)
+
+    def _configure(self, node: _Node, sdo: _Sdo, stop: threading.Event) -> None:
+        """Worker thread: the set-up of one node (see the module docstring)."""
+        settings = self.settings
+        boots = node.boots
+        sdo.remote.nmt.send_command(NMT_RESET_COMMUNICATION)
+        self._wait(stop, lambda: node.boots > boots, settings.boot_timeout_s, lambda: (
+            f"CiA 402 {node.label} did not boot up within {settings.boot_timeout_s:g} s of "
+            "NMT reset communication (drives.cia402.boot_timeout_s)"))
         sdo.check_identity()
         if objects.COB_ID_SYNC in self.od:
             sdo.write(objects.COB_ID_SYNC, 0, codec.SYNC_ID)
@@ -632,15 +672,37 @@ class Cia402Drives(MotorDriver):
                                                "the torque unit is per mille of it")
             if not settings.increments_per_rev:
                 index = axis.index(objects.POSITION_ENCODER_RESOLUTION)
-                increments = sdo.read_positive(index, 1, "or set drives.cia402."
-                                               "increments_per_rev")
-                revolutions = sdo.read_positive(index, 2, "or set drives.cia402."
-                                                "increments_per_rev")
+                hint = "or set drives.cia402.increments_per_rev"
+                increments = sdo.read_positive(index, 1, hint)
+                revolutions = sdo.read_positive(index, 2, hint)
                 self._set_resolution(axis, increments / revolutions)
             axis.Nm_per_permille = axis.rated_mNm * 1e-6 * self.gear_ratio \
                 * self.direction[axis.wheel]
-        remote.nmt.send_command(NMT_START)
         node.configured = True
+
+    def _enable(self, axis: _Axis, sdo: _Sdo, deadline: float, timeout_s: float) -> None:
+        """Worker thread: walk ``axis`` to Operation enabled by SDO (0x6040 written by SDO
+        acts at once; 0x6041 read back after each step)."""
+        controlword, statusword = (axis.index(objects.CONTROLWORD),
+                                   axis.index(objects.STATUSWORD))
+        while True:
+            self._set_state(axis, sdo.read(statusword, 0))
+            if axis.state is State.OPERATION_ENABLED:
+                return
+            if time.monotonic() > deadline:
+                raise DriverFaultError(f"CiA 402 {axis.label} did not reach Operation enabled "
+                                       f"within {timeout_s:g} s ({self.describe(axis)})")
+            if axis.state is State.FAULT:  # fault reset acts on a rising edge of bit 7
+                word = (_CW[Command.DISABLE_VOLTAGE] if axis.controlword & objects.CW_FAULT_RESET
+                        else _CW[Command.FAULT_RESET])
+            elif axis.state is State.FAULT_REACTION_ACTIVE:
+                time.sleep(0.01)  # the drive's reaction runs to its end first
+                continue
+            else:
+                word = _CW[_TOWARDS_ENABLED.get(axis.state, Command.DISABLE_VOLTAGE)] \
+                    if axis.state is not None else _CW[Command.DISABLE_VOLTAGE]
+            sdo.write(controlword, 0, word)
+            axis.controlword = word
 
     def _set_resolution(self, axis: _Axis, increments_per_rev: float) -> None:
         """Wheel angle and rate per unit of 0x6064 / 0x606C, at ``increments_per_rev``
@@ -651,57 +713,23 @@ class Cia402Drives(MotorDriver):
         axis.rad_s_per_unit = (factor * axis.rad_per_inc if in_increments
                                else factor * _TWO_PI / self.gear_ratio * sign)
 
-    @staticmethod
-    def _nmt(command: int, node: int) -> can.Message:
-        return can.Message(arbitration_id=codec.NMT_ID, is_extended_id=False,
-                           data=codec.NMT_COMMAND.pack(command, node))
-
     def _rpdo(self, axis: _Axis, controlword: int, permille: int = 0) -> can.Message:
         axis.controlword = controlword
         return can.Message(arbitration_id=axis.rpdo_id, is_extended_id=False,
                            data=codec.RPDO_CYCLIC.pack(controlword, permille))
 
-    def _towards_enabled(self) -> list[can.Message]:
-        """One step of the state machine per axis, then a SYNC that applies it."""
-        frames = []
-        for axis in self.axes:
-            if axis.state is State.FAULT:  # fault reset acts on a rising edge of bit 7
-                word = (_CW[Command.DISABLE_VOLTAGE] if axis.controlword & objects.CW_FAULT_RESET
-                        else _CW[Command.FAULT_RESET])
-            else:
-                word = _CW[_TOWARDS_ENABLED.get(axis.state, Command.DISABLE_VOLTAGE)] \
-                    if axis.state is not None else _CW[Command.DISABLE_VOLTAGE]
-            frames.append(self._rpdo(axis, word))
-        self._cycle = None
-        frames.append(_sync())
-        return frames
+    # the base class's arm hooks: this back-end arms by SDO (arm), without frames
 
     def _arm_frames(self) -> list[can.Message]:
-        self._status_at_arm = [axis.status_count for axis in self.axes]
-        return self._towards_enabled()
-
-    def _keepalive_frames(self) -> list[can.Message]:
-        return self._towards_enabled()
+        return []
 
     def _arm_confirmed(self) -> bool:
-        return (all(node.nmt_state == NmtState.OPERATIONAL for node in self.nodes)
-                and all(axis.status_count > before and axis.state is State.OPERATION_ENABLED
-                        and axis.sample is not None
-                        for axis, before in zip(self.axes, self._status_at_arm)))
+        return all(axis.state is State.OPERATION_ENABLED for axis in self.axes)
 
     def _arm_failure(self, timeout_s: float) -> str:
-        for node in self.nodes:
-            if node.nmt_state != NmtState.OPERATIONAL:
-                return (f"CiA 402 {node.label} is not NMT OPERATIONAL {timeout_s:g} s after "
-                        f"NMT start: it reports {self._nmt_name(node.nmt_state)}")
-        for axis, before in zip(self.axes, self._status_at_arm):
-            if axis.status_count == before:
-                return (f"no TPDO from CiA 402 {axis.label} within {timeout_s:g} s of "
-                        "SYNC: are its TPDOs mapped and synchronous (docs/cia402.md)?")
-            if axis.state is not State.OPERATION_ENABLED:
-                return (f"CiA 402 {axis.label} did not reach Operation enabled within "
-                        f"{timeout_s:g} s ({self.describe(axis)})")
-        return f"no position TPDO from the CiA 402 drives within {timeout_s:g} s"
+        axis = next(a for a in self.axes if a.state is not State.OPERATION_ENABLED)
+        return (f"CiA 402 {axis.label} did not reach Operation enabled within {timeout_s:g} "
+                f"s ({self.describe(axis)})")
 
     # -- frames out --------------------------------------------------------------------
 
@@ -775,7 +803,7 @@ class _Sdo:
         try:
             return action()
         except SdoAbortedError as error:
-            text = SdoAbortedError.CODES.get(error.code, "no abort text").lower()
+            text = SdoAbortedError.CODES.get(error.code, "an abort code CiA 301 does not list")
             raise ConfigError(f"{self.label} refuses {what}: SDO abort {error.code:#010x} "
                               f"({text})") from None
         except SdoCommunicationError as error:
@@ -789,7 +817,8 @@ class _Sdo:
         """SDO download of ``value``, typed by the EDS."""
         variable = self._variable(index, sub)
         data = variable.encode_raw(value)
-        self._transfer(f"{self.name(index, sub)} = {value:#x}", index, sub,
+        shown = f"{value:#x}" if value > 0xFFFF else str(value)
+        self._transfer(f"{self.name(index, sub)} = {shown}", index, sub,
                        lambda: self.remote.sdo.download(index, sub, data))
 
     def read(self, index: int, sub: int) -> int:
@@ -811,8 +840,9 @@ class _Sdo:
         """0x1000 device type (a CiA 402 drive, the EDS's), 0x1018 vendor and product."""
         device_type = self.read(objects.DEVICE_TYPE, 0)
         if device_type & 0xFFFF != 402:
-            raise ConfigError(f"{self.label} is not a CiA 402 drive: 0x1000 device type reads "
-                              f"{device_type:#010x} (profile {device_type & 0xFFFF})")
+            raise ConfigError(f"{self.label} is not a CiA 402 drive: "
+                              f"{self.name(objects.DEVICE_TYPE, 0)} reads {device_type:#010x} "
+                              f"(profile {device_type & 0xFFFF})")
         checks = [(objects.DEVICE_TYPE, 0)] + [
             (objects.IDENTITY, sub) for sub in (1, 2)
             if self.od.get_variable(objects.IDENTITY, sub) is not None]

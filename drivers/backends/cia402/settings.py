@@ -9,6 +9,7 @@ with other drives.
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -122,12 +123,36 @@ def _load_eds(path: str) -> canopen.ObjectDictionary:
 
     if not Path(path).is_file():
         raise ConfigError(f'"drives.cia402.eds": no such file: {path}')
+    # canopen logs what it finds amiss in an EDS; without a handler of the application's,
+    # Python would print it to stderr: it goes into the one line instead
+    logger = logging.getLogger("canopen")
+    notes = _Notes()
+    logger.addHandler(notes)
     try:
         od = canopen.import_od(path)
     except Exception as error:  # noqa: BLE001 (configparser's, struct's, ValueError...)
         text = " ".join(str(error).split())
-        raise ConfigError(f"{path}: not a valid EDS: {type(error).__name__}: {text}") from None
+        raise ConfigError(f"{path}: not a valid EDS: {type(error).__name__}: {text}"
+                          f"{notes.text()}") from None
+    finally:
+        logger.removeHandler(notes)
     if 0x1000 not in od or 0x6041 not in od:
-        raise ConfigError(f"{path}: not a CiA 402 drive's EDS: it has no "
-                          f"{'0x1000 device type' if 0x1000 not in od else '0x6041 statusword'}")
+        missing = "0x1000 device type" if 0x1000 not in od else "0x6041 statusword"
+        raise ConfigError(f"{path}: not a CiA 402 drive's EDS: it has no {missing}"
+                          f"{notes.text()}")
     return od
+
+
+class _Notes(logging.Handler):
+    """Collects the warnings canopen logs while it reads an EDS."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(" ".join(record.getMessage().split()))
+
+    def text(self) -> str:
+        """``" (canopen: ...; ...)"``, or "" without warnings."""
+        return f" (canopen: {'; '.join(self.messages)})" if self.messages else ""

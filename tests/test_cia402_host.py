@@ -1,0 +1,226 @@
+"""The ``cia402`` host side (:class:`drivers.backends.cia402.Cia402Drives`) against drives.
+
+Two kinds of drive, each on a real python-can bus: canopen's own ``LocalNode`` built from
+the shipped EDS (an SDO server, NMT slave, heartbeat and EMCY producer, but no PDOs and no
+state machine) on a ``virtual`` bus, for the SDO set-up, its refusals, EMCY names and
+heartbeat loss; and the back-end's emulated drives (``wmr-plant --drives cia402``, real
+time, host-local ``udp_multicast``) for the state machine.
+"""
+
+from __future__ import annotations
+
+import itertools
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+import pytest
+from canopen.sdo import SdoAbortedError
+
+from drivers.backends import make_driver
+from drivers.backends.cia402 import Cia402Drives, Cia402Settings
+from drivers.backends.cia402.objects import State
+from drivers.backends.cia402.settings import SHIPPED_EDS
+from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
+from drivers.errors import ConfigError, DriverFaultError, WatchdogError
+from drivers.protocol import EstopReason
+from drivers.robot import RobotDescription, load_robot
+
+PERIOD_S = 0.005
+#: a bound against a hang, never a timing assertion [s]
+HANG_S = 20.0
+_channels = itertools.count()
+
+
+class BareDrives:
+    """canopen LocalNodes from the shipped EDS on a ``virtual`` bus: they answer SDO and
+    NMT and send heartbeats, and show 0x6061 = what 0x6060 was set to, unless refused."""
+
+    def __init__(self, channel: str, nodes: tuple[int, ...] = (1, 2)) -> None:
+        self.network = canopen.Network()
+        self.network.connect(interface="virtual", channel=channel)
+        #: (node, index, subindex) -> the SDO abort code a write of it gets
+        self.refuse: dict[tuple[int, int, int], int] = {}
+        self.follow_mode = True
+        self.nodes = {n: self.network.create_node(n, str(SHIPPED_EDS)) for n in nodes}
+        for node in self.nodes.values():
+            node.add_write_callback(self._writer(node))
+            node.nmt.state = "PRE-OPERATIONAL"
+            node.nmt.start_heartbeat(50)
+
+    def _writer(self, node: canopen.LocalNode) -> Callable[..., None]:
+        def on_write(index: int, subindex: int, od: Any, data: bytes) -> None:
+            code = self.refuse.get((node.id, index, subindex))
+            if code is not None:
+                raise SdoAbortedError(code)
+            if index in (0x6060, 0x6860) and self.follow_mode:
+                node.sdo[index + 1].raw = data[0]
+        return on_write
+
+    def close(self) -> None:
+        for node in self.nodes.values():
+            node.nmt.stop_heartbeat()
+        self.network.disconnect()
+
+
+class Host:
+    """The back-end's host side on a bus of its own, pumped by the test."""
+
+    def __init__(self, bus: can.BusABC, description: RobotDescription | None = None) -> None:
+        self.bus = bus
+        self.events: list[tuple[str, str, str]] = []
+        self.driver = make_driver(
+            "cia402", bus.send, description or RobotDescription(), period_s=PERIOD_S,
+            events=lambda level, name, text: self.events.append((level, name, text)))
+        assert isinstance(self.driver, Cia402Drives)
+        self.drives: Cia402Drives = self.driver
+
+    def pump(self, duration_s: float) -> None:
+        end = time.perf_counter() + duration_s
+        while True:
+            msg = self.bus.recv(max(0.0, end - time.perf_counter()))
+            if msg is not None and msg.arbitration_id in self.driver.accepted_ids:
+                self.driver.handle(msg)
+            if msg is None and time.perf_counter() >= end:
+                return
+
+    def wait(self, condition: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + HANG_S
+        while not condition():
+            assert time.monotonic() < deadline, what
+            self.pump(0.01)
+
+
+@pytest.fixture
+def bare() -> Iterator[tuple[BareDrives, Host]]:
+    channel = f"cia402-host-{next(_channels)}"
+    drives = BareDrives(channel)
+    bus = can.Bus(interface="virtual", channel=channel)
+    host = Host(bus)
+    try:
+        host.wait(host.driver.present, "no heartbeat from the LocalNodes")
+        yield drives, host
+    finally:
+        host.driver.disarm()
+        bus.shutdown()
+        drives.close()
+
+
+def test_the_setup_maps_the_layout_sets_the_mode_and_starts_the_nodes(
+        bare: tuple[BareDrives, Host]) -> None:
+    drives, host = bare
+    # a LocalNode has no state machine: the set-up goes through, then the statusword it reads
+    # back stays 0
+    with pytest.raises(DriverFaultError, match=r"^CiA 402 node 1 \(left\) did not reach "
+                       r"Operation enabled within 0\.3 s \(node 1 \(left\): Not ready to "
+                       r"switch on, EMCY none\)$"):
+        host.driver.arm(host.pump, timeout_s=0.3)
+    for node_id, node in drives.nodes.items():
+        sdo = node.sdo
+        assert node.nmt.state == "OPERATIONAL"
+        assert sdo[0x1006].raw == round(PERIOD_S * 1e6)
+        assert sdo[0x1017].raw == Cia402Settings().heartbeat_ms
+        assert sdo[0x6060].raw == 10
+        # RPDO1: controlword, target torque; synchronous; the watchdog as its event timer
+        assert sdo[0x1400][1].raw == 0x200 + node_id
+        assert sdo[0x1400][2].raw == 1
+        assert sdo[0x1400][5].raw == round(Cia402Settings().rpdo_watchdog_s * 1e3)
+        assert [sdo[0x1600][i].raw for i in range(sdo[0x1600][0].raw + 1)] == [
+            2, 0x60400010, 0x60710010]
+        # TPDO1: statusword, torque actual; TPDO2: position, velocity actual; on every SYNC
+        assert sdo[0x1800][1].raw == 0x180 + node_id and sdo[0x1801][1].raw == 0x280 + node_id
+        assert sdo[0x1800][2].raw == sdo[0x1801][2].raw == 1
+        assert [sdo[0x1A00][i].raw for i in (0, 1, 2)] == [2, 0x60410010, 0x60770010]
+        assert [sdo[0x1A01][i].raw for i in (0, 1, 2)] == [2, 0x60640020, 0x606C0020]
+        # the PDOs of the layout's other axis are invalid (COB-ID bit 31)
+        for comm in (0x1401, 0x1402, 0x1403, 0x1802, 0x1803):
+            assert sdo[comm][1].raw & 0x80000000, hex(comm)
+    assert [axis.rated_mNm for axis in host.drives.axes] == [
+        drives.nodes[1].sdo[0x6076].raw] * 2
+
+
+@pytest.mark.parametrize("refused, text", [
+    ((1, 0x6060, 0), "CiA 402 node 1 (left) refuses 0x6060 Modes of operation = 10: SDO "
+     "abort 0x06090030 (Value range of parameter exceeded)"),
+    ((2, 0x1A01, 1), "CiA 402 node 2 (right) refuses 0x1a01 sub 1 (TPDO mapping parameter 2: "
+     "Application object 1) = 0x60640020: SDO abort 0x06040041 (Object cannot be mapped to the "
+     "PDO)"),
+])
+def test_a_refused_setting_is_one_line_naming_the_object_and_the_abort(
+        bare: tuple[BareDrives, Host], refused: tuple[int, int, int], text: str) -> None:
+    drives, host = bare
+    drives.refuse[refused] = 0x06090030 if refused[1] == 0x6060 else 0x06040041
+    with pytest.raises(ConfigError) as raised:
+        host.driver.arm(host.pump, timeout_s=0.3)
+    assert str(raised.value) == text
+    assert not host.driver.armed
+
+
+def test_a_drive_that_does_not_show_the_mode_is_refused(bare: tuple[BareDrives, Host]) -> None:
+    drives, host = bare
+    drives.follow_mode = False
+    drives.nodes[1].sdo[0x6061].raw = 0  # e.g. a drive still in another mode
+    with pytest.raises(ConfigError, match=r"^CiA 402 node 1 \(left\) does not take mode 10 "
+                       r"\(cyclic synchronous torque\): 0x6061 Modes of operation display reads 0 "
+                       r"after 0x6060 Modes of operation = 10$"):
+        host.driver.arm(host.pump, timeout_s=0.3)
+
+
+@pytest.mark.parametrize("index, sub, value, text", [
+    (0x1000, 0, 0x00020191, r"is not a CiA 402 drive: 0x1000 Device type reads 0x00020191 "
+     r"\(profile 401\)"),
+    (0x1018, 2, 0x1234, r"is not the drive of the EDS .*cia402\.eds: 0x1018 sub 2 \(Identity "
+     r"object: Product code\) reads 0x00001234, the EDS says 0x00000402"),
+])
+def test_a_drive_that_is_not_the_one_of_the_eds_is_refused(
+        bare: tuple[BareDrives, Host], index: int, sub: int, value: int, text: str) -> None:
+    drives, host = bare
+    variable = drives.nodes[2].sdo[index] if not sub else drives.nodes[2].sdo[index][sub]
+    variable.raw = value
+    with pytest.raises(ConfigError, match=rf"^CiA 402 node 2 \(right\) {text}$"):
+        host.driver.arm(host.pump, timeout_s=0.3)
+
+
+def test_emcy_errors_are_named_in_events_and_faults_and_reset_clears_them(
+        bare: tuple[BareDrives, Host]) -> None:
+    drives, host = bare
+    drives.nodes[1].emcy.send(0x8100, 0x11)
+    drives.nodes[2].emcy.send(0x2310, 0x03)
+    host.wait(lambda: len(host.driver.fault_names()) == 2, "the EMCYs never arrived")
+    assert host.driver.fault_names() == ["left: WATCHDOG (communication, EMCY 0x8100)",
+                                         "right: continuous over-current (EMCY 0x2310)"]
+    assert ("ERROR", "emcy", "node 1 (left): EMCY 0x8100 communication (error register 0x11)"
+            ) in host.events
+    drives.nodes[2].emcy.reset()
+    host.wait(lambda: len(host.driver.fault_names()) == 1, "the error reset never arrived")
+    assert ("INFO", "emcy", "node 2 (right): EMCY error reset") in host.events
+
+
+def test_a_silent_node_is_a_lost_heartbeat(bare: tuple[BareDrives, Host]) -> None:
+    drives, host = bare
+    host.pump(0.2)
+    assert host.driver.fault(time.perf_counter(), 0.5) is None
+    drives.nodes[2].nmt.stop_heartbeat()
+    host.pump(0.3)
+    fault = host.driver.fault(time.perf_counter(), 0.25)
+    assert fault is not None and isinstance(fault.error, WatchdogError)
+    assert fault.estop is EstopReason.HEARTBEAT_LOST
+    assert str(fault.error).startswith("lost the heartbeat of CiA 402 node 2 (right) for ")
+
+
+def test_frames_of_the_wrong_length_are_rejected_and_named() -> None:
+    drives = Cia402Drives(lambda msg: None, RobotDescription())
+    assert not drives.handle(can.Message(arbitration_id=0x281, data=bytes(4),
+                                         is_extended_id=False))
+    assert drives.last_rejection == (
+        "wrong_dlc", 0x281, "Frame 0x281 (motion of node 1 (left)) has 4 data bytes, "
+        "expected 8.")
+    assert not drives.handle(can.Message(arbitration_id=0x183, data=bytes(4),
+                                         is_extended_id=False))
+    assert drives.rejected == {"wrong_dlc": 1, "unknown_id": 1}
