@@ -6,12 +6,14 @@ reference), with each case of :data:`CASES`: ``--drives cia402`` (SYNC, RPDO tor
 TPDO status and encoder frames, odometry alone), ``--drives native`` with its sensors, and
 ``--drives native --sensors none`` (odometry alone, as cia402). Each case runs once with the
 bus as it is and once with ``--bus-timing`` at 1 Mbit/s (the modeled wire: each frame its
-real bits' time, arbitrated by identifier; ``docs/bus-timing.md``). From the logs
+real bits' time, arbitrated by identifier; ``docs/bus-timing.md``); a back-end that refuses
+it, as cia402 does for now, gets a row with its one-line refusal. From the logs
 (:func:`logs.summary.summarize_run`) it reports the steady RMS position error of the axle
 midpoint (after a third of the run, at most 20 s) against the 2 cm target, the RMS heading
 error, SYNC→torque p50/p99 as the controller measured it (SYNC sent to torques sent), the
-slots skipped (deadline misses), the bus load, and with ``--bus-timing`` SYNC→torque as the
-modeled wire delivered it. A case that fails is a row with its one-line error. The markdown
+slots skipped (deadline misses), the bus load estimated from the frame rates (worst-case
+stuffing), and with ``--bus-timing`` the modeled wire's load and SYNC→torque as it delivered
+the torques. A case that fails is a row with its one-line error. The markdown
 goes to stdout and, with ``--write``, to ``docs/benchmarks/cia402.md`` (commit and date).
 
     python -m benchmarks.cia402 --write                  # the table (12 runs of 60 s)
@@ -21,6 +23,7 @@ goes to stdout and, with ``--write``, to ``docs/benchmarks/cia402.md`` (commit a
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shlex
 import subprocess
@@ -37,7 +40,7 @@ from logs.summary import summarize_run
 REPORT = DOCS / "cia402.md"
 #: (label, ``wmr-hil run`` flags) of each case, the drives under test first
 CASES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("cia402", ("--drives", "cia402")),
+    ("cia402", ("--drives", "cia402", "--drive-kwargs", "rpdo_watchdog_s=1.0")),
     ("native", ("--drives", "native")),
     ("native, --sensors none", ("--drives", "native", "--sensors", "none")),
 )
@@ -46,7 +49,7 @@ BUS_TIMING_BITRATE = 1_000_000
 #: steady RMS position error target [m]
 TARGET_RMS_POSITION_M = 0.02
 #: watchdogs wide enough that a host stall is measured (as misses) instead of ending the run,
-#: as benchmarks.timing's
+#: as benchmarks.timing's (the CiA 402 drives' is the RPDO event timer: ``rpdo_watchdog_s``)
 TOLERANT_CONFIG = """
 [safety]
 sensor_timeout_s = 1.0
@@ -89,12 +92,13 @@ def _num(value: float | None, scale: float = 1.0, spec: str = ".0f") -> str:
 def format_table(rows: list[dict[str, Any]]) -> str:
     """Return the markdown table of the benchmark rows (a bold RMS error meets the target)."""
     head = ("| rate | drives | bus | steady RMS position [cm] | RMS heading [deg] | "
-            "SYNC→torque p50 / p99 [µs] | slots skipped | bus load 1M | "
-            "modeled SYNC→torque received p50 / p99 [µs] | UTC | Python speed [µs] |")
+            "SYNC→torque p50 / p99 [µs] | slots skipped | bus load at 1 Mbit/s, estimated | "
+            "modeled wire: load, SYNC→torque received p50 / p99 [µs] | UTC | "
+            "Python speed [µs] |")
     cells = head.count("|") - 1
     lines = [head, "|---" * cells + "|"]
     for r in rows:
-        bus = f"--bus-timing {BUS_TIMING_BITRATE // 1000} kbit/s" if r["bus_timing"] else "as is"
+        bus = f"--bus-timing, {BUS_TIMING_BITRATE / 1e6:g} Mbit/s" if r["bus_timing"] else "as is"
         start = f"| {r['rate']:.0f} Hz | {r['case']} | {bus} |"
         end = f" {r['utc']} | {r['speed_us']:.0f} |"
         if "failed" in r:
@@ -106,15 +110,14 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         if rms is not None and rms < TARGET_RMS_POSITION_M:
             rms_text = f"**{rms_text}**"
         cycles = max(1, ti["cycles"] + ti["skipped_slots"])
-        load = ti["bus_load_measured"] if ti["bus_load_measured"] is not None \
-            else ti["bus_load_1mbit"]
-        received = (f"{_num(ti['received_latency_p50_us'])} / "
-                    f"{_num(ti['received_latency_p99_us'])}" if r["bus_timing"] else "")
+        modeled = (f"{_num(ti['bus_load_measured'], 100)} %, "
+                   f"{_num(ti['received_latency_p50_us'])} / "
+                   f"{_num(ti['received_latency_p99_us'])}" if r["bus_timing"] else "")
         lines.append(
             f"{start} {rms_text} | {_num(tr['rms_heading_deg'], 1, '.2f')} | "
             f"{_num(ti['latency_p50_us'])} / {_num(ti['latency_p99_us'])} | "
             f"{ti['skipped_slots']} ({100 * ti['skipped_slots'] / cycles:.2f} %) | "
-            f"{_num(load, 100)} % | {received} |{end}")
+            f"{_num(ti['bus_load_1mbit'], 100)} % | {modeled} |{end}")
     return "\n".join(lines)
 
 
@@ -132,6 +135,7 @@ def main() -> None:
     if args.duration <= 0:
         parser.error("--duration must be positive")
     measured = provenance()
+    load_before = os.getloadavg()[0]
     root = Path(tempfile.mkdtemp(prefix="wmr-cia402-"))
     modes = (False,) if args.no_bus_timing else (False, True)
     rows = [run_case(label, flags, rate, args.duration, timed, root)
@@ -140,7 +144,9 @@ def main() -> None:
             "run, circle from the default start (0.3 m / 15° off), host-local udp_multicast, "
             "watchdogs widened to 1 s so that host stalls are measured, not fatal, "
             f"{platform.machine()} {platform.python_implementation()} "
-            f"{platform.python_version()}, {measured}, "
+            f"{platform.python_version()}, {measured}, host load average "
+            f"{load_before:.1f} before and {os.getloadavg()[0]:.1f} after on "
+            f"{os.cpu_count()} CPUs, "
             f"`{shlex.join(['python', '-m', 'benchmarks.cia402', *sys.argv[1:]])}`. "
             f"Target: steady RMS position error below {100 * TARGET_RMS_POSITION_M:g} cm "
             "(bold). SYNC→torque is the controller's (SYNC sent to the torques sent: for "
