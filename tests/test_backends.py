@@ -155,6 +155,27 @@ def test_the_run_table_sets_drive_kwargs_and_the_flags_win(tmp_path: Path) -> No
      "expected --drive-kwargs encoder_rate_ms= a value like 10, but got 'fast'"),
     (["--drives", "odrive", "--sensors", "native"],
      "--sensors native does not run with --drives odrive (it runs with --sensors none)"),
+    (["--drives", "cia402", "--drive-kwargs", "bogus=1"],
+     ("unknown --drive-kwargs key 'bogus' for --drives cia402 (known: node_ids, layout, eds, "
+      "increments_per_rev, velocity_unit, heartbeat_ms, rpdo_watchdog_s, sdo_timeout_s, "
+      "boot_timeout_s)")),
+    (["--drives", "cia402", "--drive-kwargs", "eds=/no/such.eds"],
+     '"drives.cia402.eds": no such file: /no/such.eds'),
+    (["--drives", "cia402", "--drive-kwargs", "node_ids=3,4"],
+     ("CiA 402 node id 3 collides with the native sensors' frames on the bus: its CANopen ids "
+      "hold IMU (0x183); choose other drives.cia402.node_ids")),
+    (["--drives", "cia402", "--drive-kwargs", "node_ids=4,1"],
+     ("CiA 402 node id 4 collides with the native sensors' frames on the bus: its CANopen ids "
+      "hold EMCY_IMU (0x084), POSE_FIX_XY (0x184), HEARTBEAT_IMU (0x704); choose other "
+      "drives.cia402.node_ids")),
+    (["--drives", "cia402", "--drive-kwargs", "layout=dual_axis"],
+     ('expected "drives.cia402.node_ids" to name one node twice with layout "dual_axis", but '
+      "got [1, 2]")),
+    (["--drives", "cia402", "--drive-kwargs", "velocity_unit=rps"],
+     ('expected "drives.cia402.velocity_unit" one of inc/s, rpm, 0.1rpm, 0.01rpm, 0.001rpm, '
+      "but got 'rps'")),
+    (["--drives", "cia402", "--sensors", "native"],
+     "--sensors native does not run with --drives cia402 (it runs with --sensors none)"),
 ])
 def test_bad_drive_settings_get_one_line_and_status_2(argv: list[str], text: str,
                                                       tmp_path: Path) -> None:
@@ -163,6 +184,24 @@ def test_bad_drive_settings_get_one_line_and_status_2(argv: list[str], text: str
                             capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"wmr-controller: error: {text}"]
+
+
+@pytest.mark.parametrize("text, error", [
+    ("[FileInfo]\nFileName=x\n[1000\n", ("not a valid EDS: ParsingError: Source contains "
+     "parsing errors: ")),
+    ("[FileInfo]\nFileName=x\n", ("not a CiA 402 drive's EDS: it has no 0x1000 device type "
+     "(canopen: eds file does not have a DeviceInfo section. This section is mandatory)")),
+])
+def test_a_malformed_eds_gets_one_line_and_status_2(text: str, error: str,
+                                                    tmp_path: Path) -> None:
+    eds = tmp_path / "drive.eds"
+    eds.write_text(text)
+    result = subprocess.run([sys.executable, "-m", "controller", "--drives", "cia402",
+                             "--drive-kwargs", f"eds={eds}", "--out", str(tmp_path / "no")],
+                            capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"wmr-controller: error: {eds}: {error}")
 
 
 @settings(max_examples=60, deadline=None)

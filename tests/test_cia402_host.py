@@ -10,12 +10,8 @@ time, host-local ``udp_multicast``) for the state machine.
 from __future__ import annotations
 
 import itertools
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import can
@@ -25,12 +21,10 @@ from canopen.sdo import SdoAbortedError
 
 from drivers.backends import make_driver
 from drivers.backends.cia402 import Cia402Drives, Cia402Settings
-from drivers.backends.cia402.objects import State
 from drivers.backends.cia402.settings import SHIPPED_EDS
-from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
 from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.protocol import EstopReason
-from drivers.robot import RobotDescription, load_robot
+from drivers.robot import RobotDescription
 
 PERIOD_S = 0.005
 #: a bound against a hang, never a timing assertion [s]
@@ -146,11 +140,11 @@ def test_the_setup_maps_the_layout_sets_the_mode_and_starts_the_nodes(
 
 
 @pytest.mark.parametrize("refused, text", [
-    ((1, 0x6060, 0), "CiA 402 node 1 (left) refuses 0x6060 Modes of operation = 10: SDO "
-     "abort 0x06090030 (Value range of parameter exceeded)"),
-    ((2, 0x1A01, 1), "CiA 402 node 2 (right) refuses 0x1a01 sub 1 (TPDO mapping parameter 2: "
+    ((1, 0x6060, 0), ("CiA 402 node 1 (left) refuses 0x6060 Modes of operation = 10: SDO "
+     "abort 0x06090030 (Value range of parameter exceeded)")),
+    ((2, 0x1A01, 1), ("CiA 402 node 2 (right) refuses 0x1a01 sub 1 (TPDO mapping parameter 2: "
      "Application object 1) = 0x60640020: SDO abort 0x06040041 (Object cannot be mapped to the "
-     "PDO)"),
+     "PDO)")),
 ])
 def test_a_refused_setting_is_one_line_naming_the_object_and_the_abort(
         bare: tuple[BareDrives, Host], refused: tuple[int, int, int], text: str) -> None:
@@ -173,10 +167,10 @@ def test_a_drive_that_does_not_show_the_mode_is_refused(bare: tuple[BareDrives, 
 
 
 @pytest.mark.parametrize("index, sub, value, text", [
-    (0x1000, 0, 0x00020191, r"is not a CiA 402 drive: 0x1000 Device type reads 0x00020191 "
-     r"\(profile 401\)"),
-    (0x1018, 2, 0x1234, r"is not the drive of the EDS .*cia402\.eds: 0x1018 sub 2 \(Identity "
-     r"object: Product code\) reads 0x00001234, the EDS says 0x00000402"),
+    (0x1000, 0, 0x00020191, (r"is not a CiA 402 drive: 0x1000 Device type reads 0x00020191 "
+     r"\(profile 401\)")),
+    (0x1018, 2, 0x1234, (r"is not the drive of the EDS .*cia402\.eds: 0x1018 sub 2 \(Identity "
+     r"object: Product code\) reads 0x00001234, the EDS says 0x00000402")),
 ])
 def test_a_drive_that_is_not_the_one_of_the_eds_is_refused(
         bare: tuple[BareDrives, Host], index: int, sub: int, value: int, text: str) -> None:
@@ -219,8 +213,8 @@ def test_frames_of_the_wrong_length_are_rejected_and_named() -> None:
     assert not drives.handle(can.Message(arbitration_id=0x281, data=bytes(4),
                                          is_extended_id=False))
     assert drives.last_rejection == (
-        "wrong_dlc", 0x281, "Frame 0x281 (motion of node 1 (left)) has 4 data bytes, "
-        "expected 8.")
+        "wrong_dlc", 0x281, ("Frame 0x281 (motion of node 1 (left)) has 4 data bytes, "
+        "expected 8."))
     assert not drives.handle(can.Message(arbitration_id=0x183, data=bytes(4),
                                          is_extended_id=False))
     assert drives.rejected == {"wrong_dlc": 1, "unknown_id": 1}
