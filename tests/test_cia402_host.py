@@ -10,8 +10,13 @@ time, host-local ``udp_multicast``) for the state machine.
 from __future__ import annotations
 
 import itertools
+import signal
+import struct
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import can
@@ -21,10 +26,12 @@ from canopen.sdo import SdoAbortedError
 
 from drivers.backends import make_driver
 from drivers.backends.cia402 import Cia402Drives, Cia402Settings
+from drivers.backends.cia402.objects import State
 from drivers.backends.cia402.settings import SHIPPED_EDS
+from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
 from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.protocol import EstopReason
-from drivers.robot import RobotDescription
+from drivers.robot import DEFAULT_ROBOT_FILE, RobotDescription, load_robot
 
 PERIOD_S = 0.005
 #: a bound against a hang, never a timing assertion [s]
@@ -69,11 +76,44 @@ class Host:
     def __init__(self, bus: can.BusABC, description: RobotDescription | None = None) -> None:
         self.bus = bus
         self.events: list[tuple[str, str, str]] = []
+        #: every frame the host sent
+        self.sent: list[can.Message] = []
         self.driver = make_driver(
-            "cia402", bus.send, description or RobotDescription(), period_s=PERIOD_S,
+            "cia402", self._send, description or RobotDescription(), period_s=PERIOD_S,
             events=lambda level, name, text: self.events.append((level, name, text)))
         assert isinstance(self.driver, Cia402Drives)
         self.drives: Cia402Drives = self.driver
+        self.k = 0
+
+    def _send(self, msg: can.Message) -> None:
+        self.sent.append(msg)
+        self.bus.send(msg)
+
+    def controlwords_by_sdo(self, node: int) -> list[int]:
+        """The 0x6040 values the host wrote to ``node`` by SDO (expedited downloads)."""
+        out = []
+        for msg in self.sent:
+            if msg.arbitration_id == 0x600 + node and msg.data[0] == 0x2B:
+                index, _, value = struct.unpack_from("<HBH", msg.data, 1)
+                if index == 0x6040:
+                    out.append(value)
+        return out
+
+    def cycle(self, torque: tuple[float, float] | None) -> None:
+        """One control cycle as the controller's: SYNC, the samples, the torques (None: no
+        command, as a stalled host)."""
+        self.driver.begin_cycle(self.k)
+        sync = self.driver.sync_frame(self.k)
+        assert sync is not None
+        self.driver.send_sync(self.k, sync)
+        deadline = time.monotonic() + HANG_S
+        while not self.driver.samples_complete():
+            assert time.monotonic() < deadline, f"no TPDOs for cycle {self.k}"
+            self.pump(0.001)
+        if torque is not None:
+            self.driver.command(*torque)
+        self.k += 1
+        self.pump(PERIOD_S)
 
     def pump(self, duration_s: float) -> None:
         end = time.perf_counter() + duration_s
@@ -218,3 +258,92 @@ def test_frames_of_the_wrong_length_are_rejected_and_named() -> None:
     assert not drives.handle(can.Message(arbitration_id=0x183, data=bytes(4),
                                          is_extended_id=False))
     assert drives.rejected == {"wrong_dlc": 1, "unknown_id": 1}
+
+
+@pytest.fixture
+def emulated(tmp_path: Path, bus_port: int) -> Iterator[Host]:
+    """The plant's emulated CiA 402 drives (``wmr-plant --drives cia402``, real time) and the
+    host side on one host-local bus."""
+    robot = tmp_path / "robot.toml"
+    robot.write_text(DEFAULT_ROBOT_FILE.read_text().replace("rpdo_watchdog_s = 0.1 ",
+                                                            "rpdo_watchdog_s = 0.3 "))
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "plant_emulator", "--drives", "cia402", "--rate",
+         str(1 / PERIOD_S), "--robot", str(robot), "--bus-kwargs", f"port={bus_port}",
+         "--out", str(tmp_path / "plant")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    host = Host(HostLocalMulticastBus(DEFAULT_GROUP, port=bus_port), load_robot(robot))
+    try:
+        host.wait(host.driver.present, "no heartbeat from the emulated drives")
+        yield host
+    finally:
+        host.driver.disarm()
+        host.bus.shutdown()
+        plant.send_signal(signal.SIGINT)
+        try:
+            _, stderr = plant.communicate(timeout=HANG_S)
+        except subprocess.TimeoutExpired:
+            plant.kill()
+            plant.communicate()
+            raise
+        assert plant.returncode == 0, stderr
+
+
+def test_arm_walks_the_state_machine_by_sdo_without_a_sync(emulated: Host) -> None:
+    host = emulated
+    host.driver.arm(host.pump, timeout_s=HANG_S)
+    assert [msg for msg in host.sent if msg.arbitration_id == 0x080] == []
+    for node in (1, 2):  # shutdown, switch on, enable operation
+        assert host.controlwords_by_sdo(node) == [0x06, 0x07, 0x0F]
+    for _ in range(5):
+        host.cycle((0.2, 0.2))
+    assert [axis.state for axis in host.drives.axes] == [State.OPERATION_ENABLED] * 2
+    left, right = host.drives.axes
+    assert left.torque_permille > 0 > right.torque_permille  # the right motor is mirrored
+    # disarm: shutdown in the RPDO, and a SYNC that applies it
+    host.driver.disarm()
+    host.wait(lambda: all(axis.state is State.READY_TO_SWITCH_ON for axis in host.drives.axes),
+              "the drives did not shut down")
+
+
+def test_a_watchdog_fault_is_named_and_the_next_arm_resets_it(emulated: Host) -> None:
+    host = emulated
+    host.driver.arm(host.pump, timeout_s=HANG_S)
+    host.cycle((0.1, 0.1))
+    deadline = time.monotonic() + HANG_S
+    while host.driver.fault(time.perf_counter(), HANG_S) is None:  # SYNCs, no RPDOs
+        assert time.monotonic() < deadline, "the drives' watchdog never fired"
+        host.cycle(None)
+    fault = host.driver.fault(time.perf_counter(), HANG_S)
+    assert fault is not None and isinstance(fault.error, DriverFaultError)
+    assert str(fault.error).startswith("CiA 402 fault: node 1 (left): Fault, EMCY 0x8250 "
+                                       "RPDO timeout")
+    assert "left: WATCHDOG (RPDO timeout, EMCY 0x8250)" in host.driver.fault_names()
+    assert any(name == "emcy" and "EMCY 0x8250 RPDO timeout" in text
+               for _, name, text in host.events)
+    host.driver.disarm()
+    before = len(host.controlwords_by_sdo(1))
+    host.driver.arm(host.pump, timeout_s=HANG_S)
+    # fault reset on a rising bit 7, then shutdown, switch on, enable operation
+    assert host.controlwords_by_sdo(1)[before:] == [0x80, 0x06, 0x07, 0x0F]
+    host.cycle((0.0, 0.0))
+    assert host.driver.fault(time.perf_counter(), HANG_S) is None
+    assert host.driver.fault_names() == []
+
+
+def test_an_estop_is_a_quick_stop_reported_until_the_next_arm(emulated: Host) -> None:
+    host = emulated
+    host.driver.arm(host.pump, timeout_s=HANG_S)
+    for _ in range(20):
+        host.cycle((0.5, 0.5))
+    assert host.driver.disarm(estop=EstopReason.SENSOR_WATCHDOG)
+    host.wait(lambda: host.driver.fault(time.perf_counter(), HANG_S) is not None,
+              "the drives never showed the quick stop")
+    fault = host.driver.fault(time.perf_counter(), HANG_S)
+    assert fault is not None
+    assert str(fault.error).startswith("CiA 402 quick stop (SENSOR_WATCHDOG): node 1 (left): ")
+    rpdos = [msg for msg in host.sent if msg.arbitration_id == 0x201]
+    assert struct.unpack_from("<H", rpdos[-1].data)[0] == 0x02  # quick stop, kept
+    host.driver.arm(host.pump, timeout_s=HANG_S)
+    host.cycle((0.0, 0.0))
+    assert host.driver.armed and host.driver.fault(time.perf_counter(), HANG_S) is None
