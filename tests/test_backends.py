@@ -157,7 +157,7 @@ def test_the_run_table_sets_drive_kwargs_and_the_flags_win(tmp_path: Path) -> No
      "--sensors native does not run with --drives odrive (it runs with --sensors none)"),
     (["--drives", "cia402", "--drive-kwargs", "bogus=1"],
      ("unknown --drive-kwargs key 'bogus' for --drives cia402 (known: node_ids, layout, eds, "
-      "increments_per_rev, velocity_unit, heartbeat_ms, rpdo_watchdog_s, sdo_timeout_s, "
+      "increments_per_rev, rated_torque_mNm, velocity_unit, heartbeat_ms, rpdo_watchdog_s, sdo_timeout_s, "
       "boot_timeout_s)")),
     (["--drives", "cia402", "--drive-kwargs", "eds=/no/such.eds"],
      '"drives.cia402.eds": no such file: /no/such.eds'),

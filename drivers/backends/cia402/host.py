@@ -14,7 +14,7 @@ the robot description's ``[drives]``.
   :func:`codec.pdo_layout` mapped (COB-ID invalid, transmission type 1, RPDO event timer =
   the command watchdog, mapping count 0, entries, count, COB-ID valid), 0x6060 = 10
   checked in 0x6061, 0x6076 motor rated torque and 0x608F position encoder resolution
-  read. A drive that aborts a transfer is refused in one line naming the object and the
+  read (unless the settings give them). A drive that aborts a transfer is refused in one line naming the object and the
   abort (:class:`~drivers.errors.ConfigError`, exit status 2). canopen's ``Network`` does
   not own the bus: its ``bus`` is a queue that the caller's thread empties onto ours, and
   received frames reach it (``network.notify``) from :meth:`Cia402Drives.handle`, while the
@@ -668,8 +668,9 @@ class Cia402Drives(MotorDriver):
         for axis in node.axes:
             sdo.set_mode(axis.index(objects.MODES_OF_OPERATION),
                          axis.index(objects.MODES_OF_OPERATION_DISPLAY))
-            axis.rated_mNm = sdo.read_positive(axis.index(objects.MOTOR_RATED_TORQUE), 0,
-                                               "the torque unit is per mille of it")
+            axis.rated_mNm = settings.rated_torque_mNm or sdo.read_positive(
+                axis.index(objects.MOTOR_RATED_TORQUE), 0, "the torque unit is per mille of "
+                "it; or set drives.cia402.rated_torque_mNm")
             if not settings.increments_per_rev:
                 index = axis.index(objects.POSITION_ENCODER_RESOLUTION)
                 hint = "or set drives.cia402.increments_per_rev"

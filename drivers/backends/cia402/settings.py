@@ -50,6 +50,10 @@ class Cia402Settings:
     #: encoder increments of 0x6064 per motor revolution; 0: read 0x608F position encoder
     #: resolution (sub 1 increments / sub 2 motor revolutions) from the drive
     increments_per_rev: int = 0
+    #: the torque that 1000 per mille of 0x6071 / 0x6077 is, at the motor [mN m]; 0: read
+    #: 0x6076 motor rated torque from the drive (PD4-E: the torque at its rated current
+    #: 0x203B sub 1, which it has no 0x6076 for)
+    rated_torque_mNm: int = 0
     #: unit of 0x606C velocity actual value: "inc/s" (CiA 402 default), or "rpm", "0.1rpm",
     #: "0.01rpm", "0.001rpm" (EPOS4 and PD4-E: their 0x60A9 SI unit velocity)
     velocity_unit: str = "inc/s"
@@ -95,6 +99,9 @@ class Cia402Settings:
         if self.increments_per_rev < 0:
             raise ConfigError(f'expected "{where}.increments_per_rev" >= 0 (0: read 0x608F), '
                               f"but got {self.increments_per_rev}")
+        if self.rated_torque_mNm < 0:
+            raise ConfigError(f'expected "{where}.rated_torque_mNm" >= 0 (0: read 0x6076), '
+                              f"but got {self.rated_torque_mNm}")
         if not 1 <= self.heartbeat_ms <= 0xFFFF:
             raise ConfigError(f'expected "{where}.heartbeat_ms" between 1 and 65535 ms, but '
                               f"got {self.heartbeat_ms}")
