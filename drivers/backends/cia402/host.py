@@ -871,7 +871,8 @@ class _Sdo:
         if mapped is None:
             return
         self.write(comm, objects.PDO_TRANSMISSION_TYPE, 1)
-        if event_timer_ms is not None:
+        if event_timer_ms is not None and self.od.get_variable(
+                comm, objects.PDO_EVENT_TIMER) is not None:  # an EDS without it: no write
             self.write(comm, objects.PDO_EVENT_TIMER, event_timer_ms)
         self.write(mapping, 0, 0)
         for sub, entry in enumerate(mapped, start=1):
