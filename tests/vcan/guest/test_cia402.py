@@ -6,7 +6,7 @@ The controller is the NMT master and SYNC producer; the plant emulates two CiA 4
 and nothing else: NMT commands, boot-up and heartbeats, SDO set-up (every transfer answered,
 none aborted; the mode of operation written is cyclic synchronous torque), then SYNC, RPDO1
 and TPDO1/TPDO2 per node with the lengths of the PDO layout. Runs inside the QEMU guest
-(software emulation), so the run is lock-step at 50 Hz (the drives' watchdogs count SYNCs),
+(software emulation), so the run is 200 cycles of lock-step at 50 Hz (the drives' watchdogs count SYNCs),
 the host's SDO and boot-up timeouts are widened, and nothing here judges timing.
 """
 
@@ -32,6 +32,8 @@ from tests.vcan.guest.test_wmr_hil import _run_folder, _summary, _wmr_hil
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 
 NODES = (1, 2)
+#: lock-step cycles of the run (50 Hz for 4 s): each costs tens of ms under emulation
+CYCLES = 200
 #: the host's SDO set-up on a slow CPU: each transfer a python-can round trip under emulation
 SLOW_DRIVE_KWARGS = ("sdo_timeout_s=10.0", "boot_timeout_s=60.0")
 
@@ -53,8 +55,8 @@ def _expedited_downloads(frames: list[can.Message], node: int
 
 
 def check_canopen_capture(frames: list[can.Message]) -> None:
-    """The capture of a 400-cycle run holds the CANopen exchange of nodes 1 and 2, and only
-    that (see the module docstring)."""
+    """The capture of a run of :data:`CYCLES` cycles holds the CANopen exchange of nodes 1
+    and 2, and only that (see the module docstring)."""
     by_id = Counter(msg.arbitration_id for msg in frames)
     known = {codec.NMT_ID, codec.SYNC_ID}
     for node in NODES:
@@ -89,14 +91,14 @@ def check_canopen_capture(frames: list[can.Message]) -> None:
 
     # the cycle: SYNC without data, then per node RPDO1 (4 bytes), TPDO1 (4), TPDO2 (8)
     syncs = [msg for msg in frames if msg.arbitration_id == codec.SYNC_ID]
-    assert len(syncs) >= 400 and all(msg.dlc == 0 for msg in syncs)
+    assert len(syncs) >= CYCLES and all(msg.dlc == 0 for msg in syncs)
     for node in NODES:
         for can_id, length in ((codec.rpdo_id(1, node), codec.RPDO_CYCLIC.size),
                                (codec.tpdo_id(1, node), codec.TPDO_STATUS.size),
                                (codec.tpdo_id(2, node), codec.TPDO_MOTION.size)):
             lengths = {msg.dlc for msg in frames if msg.arbitration_id == can_id}
             assert lengths == {length}, (hex(can_id), lengths)
-            assert by_id[can_id] >= 400, (hex(can_id), by_id[can_id])
+            assert by_id[can_id] >= CYCLES, (hex(can_id), by_id[can_id])
         status = [objects.state_of(codec.TPDO_STATUS.unpack(msg.data)[0]) for msg in frames
                   if msg.arbitration_id == codec.tpdo_id(1, node)]
         assert objects.State.OPERATION_ENABLED in status
@@ -111,7 +113,7 @@ def test_cia402_run_on_vcan0_speaks_canopen_and_its_candump_reads_back() -> None
         try:
             time.sleep(1.0)
             result = _wmr_hil("-i", "socketcan", "-c", CHANNEL, "--drives", "cia402",
-                              "--lockstep", "--rate", "50", "--duration", "8",
+                              "--lockstep", "--rate", "50", "--duration", str(CYCLES / 50),
                               "--drive-kwargs", *SLOW_DRIVE_KWARGS, "--out", str(folder))
         finally:
             time.sleep(1.0)
@@ -121,7 +123,7 @@ def test_cia402_run_on_vcan0_speaks_canopen_and_its_candump_reads_back() -> None
     run = json.loads((folder / "run.json").read_text())
     assert (run["run"]["bus"]["interface"], run["run"]["bus"]["channel"]) == (
         "socketcan", CHANNEL)
-    assert _summary(folder)["tracking"]["cycles_joined"] == 400
+    assert _summary(folder)["tracking"]["cycles_joined"] == CYCLES
 
     check_canopen_capture(list(can.LogReader(str(capture))))  # candump -L: canutils format
 
