@@ -89,13 +89,14 @@ class Host:
         self.sent.append(msg)
         self.bus.send(msg)
 
-    def controlwords_by_sdo(self, node: int) -> list[int]:
-        """The 0x6040 values the host wrote to ``node`` by SDO (expedited downloads)."""
+    def controlwords_by_sdo(self, node: int, controlword: int = 0x6040) -> list[int]:
+        """The ``controlword`` (axis A's 0x6040, or axis B's 0x6840) values the host wrote to
+        ``node`` by SDO (expedited downloads)."""
         out = []
         for msg in self.sent:
             if msg.arbitration_id == 0x600 + node and msg.data[0] == 0x2B:
                 index, _, value = struct.unpack_from("<HBH", msg.data, 1)
-                if index == 0x6040:
+                if index == controlword:
                     out.append(value)
         return out
 
@@ -261,12 +262,19 @@ def test_frames_of_the_wrong_length_are_rejected_and_named() -> None:
 
 
 @pytest.fixture
-def emulated(tmp_path: Path, bus_port: int) -> Iterator[Host]:
+def emulated(request: pytest.FixtureRequest, tmp_path: Path, bus_port: int) -> Iterator[Host]:
     """The plant's emulated CiA 402 drives (``wmr-plant --drives cia402``, real time) and the
-    host side on one host-local bus."""
+    host side on one host-local bus; ``[drives.cia402]`` lines from the test's parameter."""
+    table = getattr(request, "param", "")
     robot = tmp_path / "robot.toml"
-    robot.write_text(DEFAULT_ROBOT_FILE.read_text().replace("rpdo_watchdog_s = 0.1 ",
-                                                            "rpdo_watchdog_s = 0.3 "))
+    text = DEFAULT_ROBOT_FILE.read_text().replace("rpdo_watchdog_s = 0.1 ",
+                                                  "rpdo_watchdog_s = 0.3 ")
+    if table:  # the test's keys replace the defaults'
+        lines = [line for line in text.splitlines()
+                 if line.split(" = ")[0] not in {row.split(" = ")[0]
+                                                 for row in table.splitlines()}]
+        text = "\n".join(lines).replace("[drives.cia402]", f"[drives.cia402]\n{table}")
+    robot.write_text(text)
     plant = subprocess.Popen(
         [sys.executable, "-m", "plant_emulator", "--drives", "cia402", "--rate",
          str(1 / PERIOD_S), "--robot", str(robot), "--bus-kwargs", f"port={bus_port}",
@@ -347,3 +355,23 @@ def test_an_estop_is_a_quick_stop_reported_until_the_next_arm(emulated: Host) ->
     host.driver.arm(host.pump, timeout_s=HANG_S)
     host.cycle((0.0, 0.0))
     assert host.driver.armed and host.driver.fault(time.perf_counter(), HANG_S) is None
+
+
+@pytest.mark.parametrize("emulated", ['node_ids = [7, 7]\nlayout = "dual_axis"'],
+                         indirect=True)
+def test_a_dual_axis_node_drives_both_wheels(emulated: Host) -> None:
+    host = emulated
+    assert [node.node for node in host.drives.nodes] == [7]
+    host.driver.arm(host.pump, timeout_s=HANG_S)
+    for controlword in (0x6040, 0x6840):  # axis A, then axis B
+        assert host.controlwords_by_sdo(7, controlword) == [0x06, 0x07, 0x0F]
+    for _ in range(5):
+        host.cycle((0.2, 0.2))
+    # axis A in RPDO1 and TPDO1/2, axis B (the right wheel) in RPDO2 and TPDO3/4
+    assert {msg.arbitration_id for msg in host.sent if 0x200 <= msg.arbitration_id < 0x600
+            } == {0x207, 0x307}
+    left, right = host.drives.axes
+    assert (left.state, right.state) == (State.OPERATION_ENABLED, State.OPERATION_ENABLED)
+    assert left.torque_permille > 0 > right.torque_permille
+    samples = host.driver.wheel_samples()
+    assert all(sample is not None and sample.rate_rad_s > 0.0 for sample in samples)
