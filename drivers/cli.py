@@ -292,6 +292,9 @@ def _check_combination(options: RunOptions) -> None:
     cls = driver_class(options.drives)
     if options.lockstep and not cls.synchronous:
         raise ConfigError(cls.lockstep_refusal())
+    refusal = cls.bus_timing_refusal(options.lockstep) if options.bus_timing else None
+    if refusal is not None:
+        raise ConfigError(refusal)
     if options.resolved_sensors not in cls.sensor_sets:
         raise ConfigError(f"--sensors {options.resolved_sensors} does not run with --drives "
                           f"{options.drives} (it runs with --sensors "

@@ -199,6 +199,16 @@ class MotorDriver(abc.ABC):
                 "(--drives native)")
 
     @classmethod
+    def bus_timing_refusal(cls, lockstep: bool) -> str | None:
+        """One line: why ``--bus-timing`` (the modeled wire, docs/bus-timing.md) cannot run
+        with these drives, in lock-step or real time; None when it can (the default for
+        synchronous drives: the model times the SYNC cycle's frames)."""
+        if cls.synchronous:
+            return None
+        return ("--bus-timing models the SYNC cycle's frames: it needs synchronous drives "
+                "(--drives)")
+
+    @classmethod
     def settings_of(cls, description: RobotDescription) -> Any:
         """This back-end's settings in ``description`` (its ``[drives.<name>]`` table)."""
         return description.drives.settings(cls.name)

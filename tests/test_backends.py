@@ -176,6 +176,9 @@ def test_the_run_table_sets_drive_kwargs_and_the_flags_win(tmp_path: Path) -> No
       "but got 'rps'")),
     (["--drives", "cia402", "--sensors", "native"],
      "--sensors native does not run with --drives cia402 (it runs with --sensors none)"),
+    (["--drives", "cia402", "--bus-timing", "--lockstep"],
+     ("--bus-timing in lock-step models the native cycle's frames (SYNC with its seq, the "
+      "encoder and torque frames); with --drives cia402 it runs in real time only for now")),
 ])
 def test_bad_drive_settings_get_one_line_and_status_2(argv: list[str], text: str,
                                                       tmp_path: Path) -> None:

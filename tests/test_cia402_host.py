@@ -269,7 +269,7 @@ def emulated(request: pytest.FixtureRequest, tmp_path: Path, bus_port: int) -> I
     robot = tmp_path / "robot.toml"
     text = DEFAULT_ROBOT_FILE.read_text().replace("rpdo_watchdog_s = 0.1 ",
                                                   "rpdo_watchdog_s = 0.3 ")
-    if table:  # the test's keys replace the defaults'
+    if table:  # the test's keys replace the defaults
         lines = [line for line in text.splitlines()
                  if line.split(" = ")[0] not in {row.split(" = ")[0]
                                                  for row in table.splitlines()}]

@@ -318,6 +318,16 @@ class Cia402Drives(MotorDriver):
         return rates, lengths
 
     @classmethod
+    def bus_timing_refusal(cls, lockstep: bool) -> str | None:
+        """Lock-step: the bus-time model's cycle is the native one (a SYNC with its seq, the
+        native encoder and torque frames); real time: None, the wire model is the host's."""
+        if not lockstep:
+            return None
+        return ("--bus-timing in lock-step models the native cycle's frames (SYNC with its "
+                "seq, the encoder and torque frames); with --drives cia402 it runs in real "
+                "time only for now")
+
+    @classmethod
     def command_watchdog_s(cls, description: RobotDescription) -> float:
         """The RPDO event timer the host writes (``drives.cia402.rpdo_watchdog_s``) [s]."""
         settings: Cia402Settings = cls.settings_of(description)
