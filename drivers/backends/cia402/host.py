@@ -78,7 +78,7 @@ NMT_RESET_COMMUNICATION = 0x82
 #: :meth:`Cia402Drives.fault_names`
 WATCHDOG_EMCY = frozenset({objects.EMCY_COMMUNICATION, objects.EMCY_HEARTBEAT,
                            objects.EMCY_RPDO_TIMEOUT})
-#: the caller's thread pumps frames in slices this long while the set-up runs [s]
+#: the caller's thread pumps frames in slices this long while SDO transfers run [s]
 SETUP_PUMP_S = 0.002
 #: native frames a CiA 402 bus may carry besides the drives: the native sensors'
 SENSOR_NODES = (protocol.NodeId.IMU, protocol.NodeId.POSE_SENSOR)
@@ -93,7 +93,8 @@ def _sync() -> can.Message:
 #: data length of each kind of frame consumed
 _LENGTHS = {"status": codec.TPDO_STATUS.size, "motion": codec.TPDO_MOTION.size,
             "heartbeat": 1, "emcy": codec.EMCY.size, "sdo": 8}
-#: controlword that moves an axis one step towards Operation enabled, by state
+#: controlword that moves an axis one step towards Operation enabled, by state (Fault and
+#: Fault reaction active: see Cia402Drives._enable)
 _TOWARDS_ENABLED = {
     State.NOT_READY_TO_SWITCH_ON: Command.DISABLE_VOLTAGE,
     State.SWITCH_ON_DISABLED: Command.SHUTDOWN,
@@ -101,7 +102,6 @@ _TOWARDS_ENABLED = {
     State.SWITCHED_ON: Command.ENABLE_OPERATION,
     State.OPERATION_ENABLED: Command.ENABLE_OPERATION,
     State.QUICK_STOP_ACTIVE: Command.DISABLE_VOLTAGE,
-    State.FAULT_REACTION_ACTIVE: Command.DISABLE_VOLTAGE,
 }
 _CW = {cmd: objects.controlword_of(cmd) for cmd in Command}
 _FAULTED = (State.FAULT, State.FAULT_REACTION_ACTIVE)
