@@ -362,7 +362,7 @@ class Cia402Node:
                 mapping = (RPDO_MAP if receive else TPDO_MAP) + number - 1
                 for sub in range(1, self.value(mapping, 0) + 1):
                     self._check_entry(what, codec.Mapped.of_entry(self.value(mapping, sub)),
-                                      receive)
+                                      receive, enabling=True)
         elif subindex == PDO_TRANSMISSION_TYPE:
             allowed = (value <= TRANSMISSION_SYNC_MAX or value in TRANSMISSION_EVENT
                        if receive else 1 <= value <= TRANSMISSION_SYNC_MAX)
@@ -395,13 +395,16 @@ class Cia402Node:
         if value:
             self._check_entry(what, codec.Mapped.of_entry(value), receive)
 
-    def _check_entry(self, what: str, entry: codec.Mapped, receive: bool) -> None:
-        """Refuse (0x06040041) an entry the drive cannot map in this direction."""
+    def _check_entry(self, what: str, entry: codec.Mapped, receive: bool, *,
+                     enabling: bool = False) -> None:
+        """Refuse (0x06040041) an entry the drive cannot map in this direction; one of an
+        axis the node does not have only when its PDO is enabled (the EDS's default
+        mappings of axis B must read back and write again on a single-axis node)."""
         mappable = False
         if entry.index in self.od and entry.subindex == 0 and 0x6000 <= entry.index < 0x7000:
             axis_number, base = split_axis(entry.index)
             variable = self._variable(entry.index, 0)
-            mappable = (axis_number in self.axes and variable.pdo_mappable
+            mappable = ((axis_number in self.axes or not enabling) and variable.pdo_mappable
                         and base in (RPDO_OBJECTS if receive else TPDO_OBJECTS)
                         and len(variable) == entry.bits)
         elif entry.index == ERROR_REGISTER and not receive:
