@@ -365,8 +365,8 @@ def test_a_dual_axis_node_drives_both_wheels(emulated: Host) -> None:
     host.driver.arm(host.pump, timeout_s=HANG_S)
     for controlword in (0x6040, 0x6840):  # axis A, then axis B
         assert host.controlwords_by_sdo(7, controlword) == [0x06, 0x07, 0x0F]
-    for _ in range(5):
-        host.cycle((0.2, 0.2))
+    for _ in range(20):
+        host.cycle((0.5, 0.5))
     # axis A in RPDO1 and TPDO1/2, axis B (the right wheel) in RPDO2 and TPDO3/4
     assert {msg.arbitration_id for msg in host.sent if 0x200 <= msg.arbitration_id < 0x600
             } == {0x207, 0x307}
@@ -374,4 +374,4 @@ def test_a_dual_axis_node_drives_both_wheels(emulated: Host) -> None:
     assert (left.state, right.state) == (State.OPERATION_ENABLED, State.OPERATION_ENABLED)
     assert left.torque_permille > 0 > right.torque_permille
     samples = host.driver.wheel_samples()
-    assert all(sample is not None and sample.rate_rad_s > 0.0 for sample in samples)
+    assert all(sample is not None and sample.rate_rad_s > 0.0 for sample in samples), samples
