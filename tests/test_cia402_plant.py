@@ -328,6 +328,32 @@ def test_malformed_and_foreign_frames_are_counted_while_the_drives_go_on(drive: 
     assert sorted(rows["frame_id"]) == sorted(msg.arbitration_id for msg in bad)
 
 
+def test_a_sync_counter_numbers_the_cycles_across_skipped_slots(drive: Drive) -> None:
+    master, plant, folder = drive
+    sdo = master.nodes[1].sdo
+    sdo[0x1006].raw = round(PERIOD_S * 1e6)
+    with pytest.raises(canopen.SdoAbortedError) as error:
+        sdo[0x1019].raw = 240  # CiA 301: only while 0x1006 is 0
+    assert error.value.code == 0x08000022
+    sdo[0x1006].raw = 0
+    with pytest.raises(canopen.SdoAbortedError) as error:
+        sdo[0x1019].raw = 1
+    assert error.value.code == 0x06090030
+    sdo[0x1019].raw = 240
+    sdo[0x1006].raw = round(PERIOD_S * 1e6)
+    counters = [6, 7, 8, 10, 240, 1, 2]  # cycles 5, 6, 7, 9 (8 skipped), 239, 240, 241
+    for counter in counters:
+        master.network.sync.transmit(counter)
+        time.sleep(PERIOD_S)
+    master.bus.send(can.Message(arbitration_id=0x080, data=b"\x00", is_extended_id=False))
+    time.sleep(0.2)
+    master.close()
+    run = stop_plant(plant, folder)
+    assert run["plant_stats"]["rejected_frames"] == {"sync_counter": 1}
+    truth = read_topic_table(folder / "plant.mcap", "/plant/truth")
+    assert list(truth["seq"]) == [5, 6, 7, 9, 239, 240, 241]
+
+
 def _lockstep_run(folder: Path, port: int, cycles: int) -> list[tuple[bytes, ...]]:
     """A scripted master against a lock-step plant: NMT start, enable, torque; each cycle
     waits for both nodes' TPDO1 and TPDO2 before the next SYNC. Returns each cycle's four

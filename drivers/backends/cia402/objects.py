@@ -50,6 +50,8 @@ COB_ID_EMCY = 0x1014
 CONSUMER_HEARTBEAT_TIME = 0x1016
 PRODUCER_HEARTBEAT_TIME = 0x1017
 IDENTITY = 0x1018
+#: 0x1019: SYNC carries a counter 1..this (2..240); 0: SYNC without data
+SYNC_COUNTER_OVERFLOW = 0x1019
 SDO_SERVER = 0x1200
 #: the first of four RPDO communication / mapping parameters (0x1400-0x1403, 0x1600-0x1603)
 RPDO_COMM = 0x1400

@@ -62,6 +62,7 @@ from canopen.objectdictionary import ODVariable, datatypes
 from drivers.backends.cia402 import codec
 from drivers.backends.cia402.emulator import RPDO_OBJECTS, TPDO_OBJECTS, AxisConfig, Cia402Axis
 from drivers.backends.cia402.objects import (
+    ABORT_DEVICE_STATE,
     ABORT_NOT_MAPPABLE,
     ABORT_PDO_LENGTH,
     ABORT_UNSUPPORTED_ACCESS,
@@ -79,6 +80,7 @@ from drivers.backends.cia402.objects import (
     PRE_DEFINED_ERROR_FIELD,
     RPDO_COMM,
     RPDO_MAP,
+    SYNC_COUNTER_OVERFLOW,
     TPDO_COMM,
     TPDO_MAP,
     TRANSMISSION_EVENT,
@@ -94,6 +96,7 @@ from drivers.faults import FaultConfig, wrap_bus
 from drivers.protocol import NmtCommand, NodeId
 from drivers.realtime import IdlePoller
 from drivers.robot import DriveSpec, EncoderSpec
+from drivers.timedbus import BusTimingConfig, wrap_timed
 from logs.live import LiveTarget, live_announcement
 from logs.schemas import pose_in_frame
 from logs.writer import LogWriter
@@ -328,6 +331,12 @@ class Cia402Node:
                 self._abort(ABORT_VALUE_RANGE, "0x1003 sub 0: only 0 (clear the history) "
                                                f"may be written, not {value}")
             self.errors.clear()
+        elif index == SYNC_COUNTER_OVERFLOW:
+            if value == 1 or value > 240:
+                self._abort(ABORT_VALUE_RANGE, f"0x1019 = {value} refused (0, or 2..240)")
+            if self.value(COMMUNICATION_CYCLE_PERIOD):
+                self._abort(ABORT_DEVICE_STATE, "0x1019 changes only while 0x1006 is 0 "
+                                                "(CiA 301)")
         elif index == COB_ID_SYNC and value != codec.SYNC_ID:
             self._abort(ABORT_VALUE_RANGE, f"0x1005 = {value:#x} refused: the drive consumes "
                                            f"SYNC {codec.SYNC_ID:#05x} only")
@@ -586,8 +595,10 @@ class Cia402PlantNode:
         self._limit_Nm = plant.scenario.truth.drives.torque_limit_Nm
         self._command_seq = 0
         self.t0 = time.perf_counter()
-        #: SYNCs handled; the next one's number
+        #: SYNCs handled; the control cycle of the last one (-1: none yet), its arrival [s]
         self.sync_count = 0
+        self.last_seq = -1
+        self._last_sync_arrival_s = 0.0
         #: frames handed on, rejected per reason, ignored (valid, not now) per reason
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
@@ -609,7 +620,7 @@ class Cia402PlantNode:
     def log_time_ns(self) -> int:
         """Log time: the last SYNC's ``seq × period`` in lock-step, else the wall clock."""
         if self.lockstep:
-            return max(self.sync_count - 1, 0) * self.period_ns
+            return max(self.last_seq, 0) * self.period_ns
         return time.time_ns()
 
     def _catch_up(self, now_s: float) -> None:
@@ -646,12 +657,13 @@ class Cia402PlantNode:
                                                    "emulated drives answer no RTR.")
             return
         if frame_id == codec.SYNC_ID:
-            if dlc > 1:
-                self._reject("wrong_dlc", frame_id, f"SYNC with {dlc} data bytes (0, or 1 "
-                                                    "for a counter).")
+            if dlc > 1 or (dlc == 1 and not 1 <= msg.data[0] <= 240):
+                self._reject("wrong_dlc" if dlc > 1 else "sync_counter", frame_id,
+                             f"SYNC with {dlc} data bytes (0, or 1: a counter 1..240)"
+                             if dlc > 1 else f"SYNC counter {msg.data[0]} (1..240).")
                 return
             self.accepted += 1
-            self.on_sync()
+            self.on_sync(msg.data[0] if dlc else None, msg.timestamp or time.time())
             return
         if not self.lockstep:
             self._catch_up(self.now())
@@ -718,20 +730,42 @@ class Cia402PlantNode:
 
     # -- SYNC ------------------------------------------------------------------------------
 
-    def on_sync(self) -> None:
-        """One SYNC: bring the plant to it, actuate, sample, answer, log."""
-        seq = self.sync_count
-        self.sync_count += 1
-        if seq == 0:
-            if self.lockstep:
-                self.canbus.rebase(0.0)  # heartbeats from now on on the SYNC schedule
-            if self.on_start is not None:
-                self.on_start()
+    def _sync_seq(self, counter: int | None, arrival_s: float) -> int:
+        """The control cycle of a SYNC: from its counter (0x1019: the host sends cycle k's
+        SYNC with k mod overflow + 1), else one more than the last in lock-step, and in real
+        time one more per period elapsed since the last SYNC's arrival [s] (a controller that
+        skips slots sends no SYNC for them)."""
+        last = self.last_seq
+        if counter is not None:
+            if last < 0:
+                return counter - 1
+            overflow = next((node.value(SYNC_COUNTER_OVERFLOW) for node in self.nodes.values()
+                             if node.value(SYNC_COUNTER_OVERFLOW)), 240)
+            return last + ((counter - 1 - last) % overflow or overflow)
+        if last < 0:
+            return 0
         if self.lockstep:
-            if seq > 0:
+            return last + 1
+        return last + max(1, round((arrival_s - self._last_sync_arrival_s) / self.period_s))
+
+    def on_sync(self, counter: int | None = None, arrival_s: float = 0.0) -> None:
+        """One SYNC (``counter``: its counter byte, if any; ``arrival_s``: its receive time
+        [s]): bring the plant to it, actuate, sample, answer, log."""
+        seq = self._sync_seq(counter, arrival_s)
+        first = self.last_seq < 0
+        elapsed = seq if first else seq - self.last_seq
+        self.last_seq, self._last_sync_arrival_s = seq, arrival_s
+        self.sync_count += 1
+        if self.lockstep:
+            for _ in range(elapsed):  # a period per stretch, as in real time
                 self._integrate(self._substeps)
         else:
             self._catch_up(self.now())
+        if first:
+            if self.lockstep:
+                self.canbus.rebase(self.plant.t)  # heartbeats on the SYNC schedule from now
+            if self.on_start is not None:
+                self.on_start()
         now = self.now()
         truth = self.plant.truth()
         encoders = self.plant.sample(seq).encoders
@@ -788,7 +822,7 @@ class Cia402PlantNode:
             self.log.event(log_ns, level, name, text)
         states = [(axis.statusword, axis.error_code) for axis in self.axes]
         if states != self._last_states:
-            seq = max(self.sync_count - 1, 0)
+            seq = max(self.last_seq, 0)
             for axis, (statusword, error) in zip(self.axes, states):
                 self.log.write(self._ch_drives, log_ns, {
                     "seq": seq, "t": seq * self.period_s, "node": axis.config.node_id,
@@ -843,7 +877,8 @@ def cia402_settings(drives: DriveSpec, settings: Any, encoder: EncoderSpec) -> d
     factor, in_increments = VELOCITY_UNITS[settings.velocity_unit]
     return {
         **dataclasses.asdict(settings),
-        "rated_torque_mNm": max(1, round(drives.torque_limit_Nm / drives.gear_ratio * 1e3)),
+        "rated_torque_mNm": settings.rated_torque_mNm
+        or max(1, round(drives.torque_limit_Nm / drives.gear_ratio * 1e3)),
         "encoder_increments": settings.increments_per_rev or encoder.counts_per_rev,
         "gear_ratio_fraction": [gear.numerator, gear.denominator],
         "velocity_rev_s_per_unit": None if in_increments else factor,
@@ -877,7 +912,7 @@ def serve(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
           initial_state: Sequence[float], faults: FaultConfig, rt_text: str,
           poller: IdlePoller | None, folder: Path,
           announce: Callable[[str], None] | None = None,
-          check_stop: Callable[[], None], bus_timing: object = None,
+          check_stop: Callable[[], None], bus_timing: BusTimingConfig | None = None,
           live: LiveTarget | None = None) -> int:
     """Open the bus, serve ``plant`` with the emulated CiA 402 drives until stopped, and
     write run.json.
@@ -888,22 +923,25 @@ def serve(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
     :param poller: ``--idle-poll``'s poller, started on the first SYNC
     :param announce: reports the bus choice
     :param check_stop: raises KeyboardInterrupt once a stop was requested
-    :param bus_timing: must be None: the bus-time model knows the native frames only
+    :param bus_timing: the modeled bus (``--bus-timing``), real time only: the host's
+        shared wire places every frame by id; the lock-step model knows the native cycle
     :param live: the log's live view (:mod:`logs.live`)
     :returns: the exit status (0)
-    :raises ConfigError: for --bus-timing, or settings the drives refuse
+    :raises ConfigError: for --bus-timing in lock-step, or settings the drives refuse
     """
-    if bus_timing is not None:
-        raise ConfigError("--bus-timing models the native protocol's frames; it does not "
-                          "run with --drives cia402")
+    if bus_timing is not None and options.lockstep:
+        raise ConfigError("--bus-timing with --drives cia402 runs in real time only: the "
+                          "lock-step bus model knows the native cycle's frames")
     scenario = plant.scenario
     truth = scenario.truth
     settings = cia402_settings(truth.drives, run_drive_settings(truth, options), truth.encoder)
     configs = build_nodes(settings)
     node_bus, choice = open_bus(args, role="plant", accept_ids=_accept_ids(configs),
                                 announce=announce)
-    bus = wrap_bus(node_bus, faults, role="plant", seed=options.seed,
-                   lockstep=options.lockstep, period_s=options.period_s)
+    bus = wrap_timed(wrap_bus(node_bus, faults, role="plant", seed=options.seed,
+                              lockstep=options.lockstep, period_s=options.period_s),
+                     bus_timing, role="plant", period_s=options.period_s, lockstep=False,
+                     choice=choice)
     if options.rt:
         print(f"plant: {rt_text}", file=sys.stderr)
     update_run_json(folder, {
@@ -912,6 +950,7 @@ def serve(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
                   "lockstep": options.lockstep, "substeps": scenario.substeps,
                   "initial_state": list(initial_state), "bus": choice.to_dict(),
                   "faults": faults.to_dict(), "rt": rt_text, "truth": truth.to_dict(),
+                  "bus_timing": None if bus_timing is None else bus_timing.to_dict(),
                   "drives": "cia402", "cia402": settings},
     })
     metadata = {"plant": {"scenario": scenario.name, "seed": str(options.seed),
