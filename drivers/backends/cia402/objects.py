@@ -23,13 +23,13 @@ Transitions 0, 1, 12 (stop completed), 13 and 14 are the drive's own;
 :func:`next_state` gives those the controlword commands.
 
 The drive's communication watchdog (the emulated drive's, documented here for the host):
-in OPERATION_ENABLED, while NMT OPERATIONAL, the drive expects a SYNC and the RPDO that
-carries the controlword within the watchdog time, which is RPDO1's event timer
-(0x1400 sub 5, [ms], CiA 301's RPDO deadline monitoring) when it is not 0, and otherwise
-:data:`WATCHDOG_CYCLES` communication cycles (0x1006 [µs]); both 0 disable it. On expiry
-it sends EMCY :data:`EMCY_COMMUNICATION` (0x8100) and enters the fault reaction (torque
-off). A consumer heartbeat (0x1016) that times out sends EMCY :data:`EMCY_HEARTBEAT`
-(0x8130) and faults the same way.
+while the power stage is on (OPERATION_ENABLED, QUICK_STOP_ACTIVE), an axis expects the RPDO
+that carries its objects within that RPDO's event timer (0x1400 + n sub 5 [ms], CiA 301's
+RPDO deadline monitoring), and a SYNC within the same time, or, with no event timer,
+within :data:`WATCHDOG_CYCLES` communication cycles (0x1006 [µs]); 0 disables either. On
+expiry it sends EMCY :data:`EMCY_RPDO_TIMEOUT` (0x8250) or :data:`EMCY_COMMUNICATION`
+(0x8100, no SYNC) and enters the fault reaction (torque off at once). A consumer heartbeat
+(0x1016) that times out sends EMCY :data:`EMCY_HEARTBEAT` (0x8130) and faults the same way.
 """
 
 from __future__ import annotations

@@ -24,14 +24,18 @@ counted per reason (``plant_stats.rejected_frames``) and logged on ``/bus/reject
 frames valid in CANopen but not now (a PDO while not OPERATIONAL, an SDO while STOPPED)
 are counted in ``plant_stats.ignored_frames``.
 
+Cycles. A SYNC's control cycle ``seq`` comes from its counter byte when the host sends one
+(0x1019 synchronous counter overflow value: cycle k's SYNC carries k mod overflow + 1);
+without one it is one more than the last SYNC's in lock-step, and in real time one more per
+period elapsed since the last SYNC arrived (the controller sends no SYNC for a slot it
+skips). ``/plant/truth`` is logged on each SYNC with that ``seq`` (``t = seq × period``).
+
 Clocks. Real time: plant time is the wall clock since :meth:`Cia402PlantNode.serve`
 started, integrated in whole substeps whenever a frame arrives and at least every half
-period, so the drives' watchdogs run while no SYNC comes. Lock-step: SYNC n (the plant
-numbers them from 0: CiA 301's SYNC has no counter) advances the plant by exactly one
-period; then the axes act on their latched RPDOs and run their timers, EMCYs and due
-heartbeats go out, then the TPDOs (node by node, each in PDO order). Before the first SYNC
-plant time stays 0 and heartbeats follow the wall clock. ``/plant/truth`` is logged on
-each SYNC with its number as ``seq`` (``t = seq × period``).
+period, so the drives' watchdogs run while no SYNC comes. Lock-step: each SYNC advances the
+plant to ``seq × period``, a period per stretch; then the axes act on their latched RPDOs
+and run their timers, EMCYs and due heartbeats go out, then the TPDOs (node by node, each in
+PDO order). Before the first SYNC plant time stays 0 and heartbeats follow the wall clock.
 
 The wheel's motor model (torque lag, the wheel's torque limit, friction) is the plant's own
 drive (:class:`~plant_emulator.devices.MotorDrive`), kept armed and commanded with the
