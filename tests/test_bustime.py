@@ -131,10 +131,11 @@ ODRIVE = [(f"odrive {node} cmd {cmd:#x}", (node << 5) | cmd, 8)
 
 
 #: CiA 402 over the CiA 301 pre-defined connection set (drivers.backends.cia402.codec), nodes
-#: 1 and 2: NMT, SYNC (DLC 0), EMCY, RPDO1 and TPDO1/TPDO2, the second axis of a dual-axis
-#: node (RPDO2, TPDO3, TPDO4), SDO both ways (8 bytes) and the heartbeat (1 byte: the state)
+#: 1 and 2: NMT, SYNC (without and with its 1-byte counter), EMCY, RPDO1 and TPDO1/TPDO2, the
+#: second axis of a dual-axis node (RPDO2, TPDO3, TPDO4), SDO both ways (8 bytes) and the
+#: heartbeat (1 byte: the state)
 CIA402 = [("cia402 NMT", cia402.NMT_ID, cia402.NMT_COMMAND.size),
-          ("cia402 SYNC", cia402.SYNC_ID, 0)] + [
+          ("cia402 SYNC", cia402.SYNC_ID, 0), ("cia402 SYNC with counter", cia402.SYNC_ID, 1)] + [
     (f"cia402 node {node} {kind}", can_id, length)
     for node in (1, 2)
     for kind, can_id, length in (
