@@ -4,14 +4,16 @@ back with python-can and canopen.
 The controller is the NMT master and SYNC producer; the plant emulates two CiA 402 drives
 (nodes 1 and 2, canopen ``LocalNode``s). The capture must hold the whole CANopen exchange,
 and nothing else: NMT commands, boot-up and heartbeats, SDO set-up (every transfer answered,
-none aborted; the mode of operation written is cyclic synchronous torque), then SYNC, RPDO1
-and TPDO1/TPDO2 per node with the lengths of the PDO layout. Runs inside the QEMU guest
+none aborted; the mode of operation written is cyclic synchronous torque), then SYNC (its
+counter, if any, counting up), RPDO1 and TPDO1/TPDO2 per node with the lengths of the PDO
+layout. Runs inside the QEMU guest
 (software emulation), so the run is 200 cycles of lock-step at 50 Hz (the drives' watchdogs count SYNCs),
 the host's SDO and boot-up timeouts are widened, and nothing here judges timing.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 import subprocess
@@ -89,9 +91,16 @@ def check_canopen_capture(frames: list[can.Message]) -> None:
                  if index == objects.MODES_OF_OPERATION]
         assert modes and set(modes) == {objects.CYCLIC_SYNCHRONOUS_TORQUE}, modes
 
-    # the cycle: SYNC without data, then per node RPDO1 (4 bytes), TPDO1 (4), TPDO2 (8)
+    # the cycle: SYNC, without data or with CiA 301's counter (1..overflow, one up per SYNC),
+    # then per node RPDO1 (4 bytes), TPDO1 (4), TPDO2 (8)
     syncs = [msg for msg in frames if msg.arbitration_id == codec.SYNC_ID]
-    assert len(syncs) >= CYCLES and all(msg.dlc == 0 for msg in syncs)
+    assert len(syncs) >= CYCLES and len({msg.dlc for msg in syncs}) == 1
+    if syncs[0].dlc == 1:
+        counters = [msg.data[0] for msg in syncs]
+        assert all(1 <= c <= 240 for c in counters), counters
+        assert all(b == a + 1 or b == 1 for a, b in itertools.pairwise(counters)), counters
+    else:
+        assert syncs[0].dlc == 0
     for node in NODES:
         for can_id, length in ((codec.rpdo_id(1, node), codec.RPDO_CYCLIC.size),
                                (codec.tpdo_id(1, node), codec.TPDO_STATUS.size),
