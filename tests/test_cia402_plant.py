@@ -99,6 +99,7 @@ def start_plant(folder: Path, port: int, *extra: str) -> subprocess.Popen[str]:
 
 
 def stop_plant(plant: subprocess.Popen[str], folder: Path) -> dict[str, Any]:
+    """Stop the plant (SIGINT); it must exit 0 without a traceback. Returns its run.json."""
     if plant.poll() is None:
         plant.send_signal(signal.SIGINT)
     try:
@@ -108,6 +109,7 @@ def stop_plant(plant: subprocess.Popen[str], folder: Path) -> dict[str, Any]:
         plant.communicate()
         raise
     assert plant.returncode == 0, stderr
+    assert "Traceback" not in stderr, stderr
     run: dict[str, Any] = json.loads((folder / "run.json").read_text())
     return run
 
@@ -315,7 +317,9 @@ def test_malformed_and_foreign_frames_are_counted_while_the_drives_go_on(drive: 
            can.Message(arbitration_id=0x000, data=b"\x01", is_extended_id=False),
            can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False),
            can.Message(arbitration_id=0x1ABCDE, data=bytes(8), is_extended_id=True),
-           can.Message(arbitration_id=0x181, is_remote_frame=True, is_extended_id=False)]
+           can.Message(arbitration_id=0x181, is_remote_frame=True, is_extended_id=False),
+           # an SDO download segment with no transfer initiated: canopen's server aborts it
+           can.Message(arbitration_id=0x601, data=bytes(8), is_extended_id=False)]
     for msg in bad:
         master.bus.send(msg)
     for _ in range(20):
@@ -323,7 +327,8 @@ def test_malformed_and_foreign_frames_are_counted_while_the_drives_go_on(drive: 
     assert all(master.status(n)[0] is State.OPERATION_ENABLED for n in NODES)
     master.close()
     rejected = stop_plant(plant, folder)["plant_stats"]["rejected_frames"]
-    assert rejected == {"wrong_dlc": 4, "unknown_id": 1, "extended_id": 1, "remote_frame": 1}
+    assert rejected == {"wrong_dlc": 4, "unknown_id": 1, "extended_id": 1, "remote_frame": 1,
+                        "sdo_protocol": 1}
     rows = read_topic_table(folder / "plant.mcap", "/bus/rejections")
     assert sorted(rows["frame_id"]) == sorted(msg.arbitration_id for msg in bad)
 

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import struct
 import sys
 import time
@@ -123,6 +124,8 @@ _STRUCT_CODES = {datatypes.INTEGER8: "b", datatypes.UNSIGNED8: "B", datatypes.IN
 #: the torque seq handed to the plant's drive wraps like a SYNC sequence
 _SEQ_MASK = 0xFFFF
 _NMT_RESET_NODE, _NMT_RESET_COMMUNICATION = 0x81, 0x82
+#: SDO abort: client/server command specifier not valid or unknown (CiA 301)
+_ABORT_COMMAND_SPECIFIER = 0x05040001
 _NMT_NAMES = {int(state): state.name for state in NmtState}
 #: canopen's NMT state names -> the heartbeat's state byte
 _NMT_STATE_OF = {"INITIALISING": NmtState.BOOT_UP, "STOPPED": NmtState.STOPPED,
@@ -188,6 +191,19 @@ class CanopenBus(can.BusABC):
         """Make every periodic frame due at ``now_s`` [s] (a new polling clock)."""
         for task in self._tasks:
             task.next_s = now_s
+
+
+class _CanopenErrors(logging.Handler):
+    """canopen's own errors while it serves a frame (e.g. an SDO segment without its
+    initiate: its server aborts the transfer and logs the exception): kept for the plant to
+    count as a rejected frame, instead of a traceback on stderr."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.ERROR)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(" ".join(record.getMessage().split()))
 
 
 # -- one node ------------------------------------------------------------------------------
@@ -613,6 +629,10 @@ class Cia402PlantNode:
         self._ch_reject = log.channel("/bus/rejections")
         self._last_states: list[tuple[int, int]] = []
         self._sdo_ids = {codec.sdo_rx_id(node): node for node in self.nodes}
+        self._canopen_errors = _CanopenErrors()
+        self._canopen_log = logging.getLogger("canopen")
+        self._canopen_log.addHandler(self._canopen_errors)
+        self._canopen_log.propagate = False
 
     # -- clock ----------------------------------------------------------------------------
 
@@ -723,8 +743,23 @@ class Cia402PlantNode:
         node.receive_rpdo(pdo, bytes(msg.data), self.now())
 
     def _notify(self, msg: can.Message) -> None:
-        self.accepted += 1
-        self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        try:
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        except struct.error as error:
+            # canopen's SDO server fails to word its own abort for a segment of no transfer
+            # (it has no index to name): the abort goes out here, the frame is counted
+            self._canopen_errors.messages.append(f"{type(error).__name__}: {error}")
+            node = self._sdo_ids[msg.arbitration_id]
+            self.bus.send(can.Message(
+                arbitration_id=codec.sdo_tx_id(node), is_extended_id=False,
+                data=struct.pack("<BHBL", 0x80, 0, 0, _ABORT_COMMAND_SPECIFIER)))
+        errors = self._canopen_errors.messages
+        if errors:
+            self._reject("sdo_protocol", msg.arbitration_id,
+                         f"canopen refused the frame {bytes(msg.data).hex()}: {'; '.join(errors)}")
+            errors.clear()
+        else:
+            self.accepted += 1
 
     def _reject(self, reason: str, frame_id: int, text: str) -> None:
         self.rejected[reason] += 1
@@ -867,6 +902,8 @@ class Cia402PlantNode:
         for node in self.nodes.values():
             node.local.nmt.stop_heartbeat()
         self.canbus.shutdown()
+        self._canopen_log.removeHandler(self._canopen_errors)
+        self._canopen_log.propagate = True
 
 
 # -- set-up --------------------------------------------------------------------------------
