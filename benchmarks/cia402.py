@@ -6,8 +6,8 @@ reference), with each case of :data:`CASES`: ``--drives cia402`` (SYNC, RPDO tor
 TPDO status and encoder frames, odometry alone), ``--drives native`` with its sensors, and
 ``--drives native --sensors none`` (odometry alone, as cia402). Each case runs once with the
 bus as it is and once with ``--bus-timing`` at 1 Mbit/s (the modeled wire: each frame its
-real bits' time, arbitrated by identifier; ``docs/bus-timing.md``); a back-end that refuses
-it, as cia402 does for now, gets a row with its one-line refusal. From the logs
+real bits' time, arbitrated by identifier; ``docs/bus-timing.md``; in real time the host's
+shared wire); a case that refuses it gets a row with its one-line refusal. From the logs
 (:func:`logs.summary.summarize_run`) it reports the steady RMS position error of the axle
 midpoint (after a third of the run, at most 20 s) against the 2 cm target, the RMS heading
 error, SYNC→torque p50/p99 as the controller measured it (SYNC sent to torques sent), the
@@ -151,8 +151,8 @@ def main() -> None:
             f"Target: steady RMS position error below {100 * TARGET_RMS_POSITION_M:g} cm "
             "(bold). SYNC→torque is the controller's (SYNC sent to the torques sent: for "
             "cia402 the RPDOs, for native TORQUE_L/R); the modeled one is from SYNC handed "
-            "over to the later torque frame's modeled delivery (drivers.timedbus.WireStats; "
-            "n/a where the model does not know the back-end's torque frames).\n\n"
+            "over to the later torque frame's modeled delivery (drivers.timedbus.WireStats, "
+            "which knows the native SYNC and torque frames only: n/a for cia402).\n\n"
             f"{format_table(rows)}\n")
     publish(text, REPORT, args.write)
 
