@@ -157,8 +157,8 @@ def test_the_run_table_sets_drive_kwargs_and_the_flags_win(tmp_path: Path) -> No
      "--sensors native does not run with --drives odrive (it runs with --sensors none)"),
     (["--drives", "cia402", "--drive-kwargs", "bogus=1"],
      ("unknown --drive-kwargs key 'bogus' for --drives cia402 (known: node_ids, layout, eds, "
-      "increments_per_rev, rated_torque_mNm, velocity_unit, heartbeat_ms, rpdo_watchdog_s, sdo_timeout_s, "
-      "boot_timeout_s)")),
+      "increments_per_rev, rated_torque_mNm, velocity_unit, sync_counter, heartbeat_ms, "
+      "rpdo_watchdog_s, sdo_timeout_s, boot_timeout_s)")),
     (["--drives", "cia402", "--drive-kwargs", "eds=/no/such.eds"],
      '"drives.cia402.eds": no such file: /no/such.eds'),
     (["--drives", "cia402", "--drive-kwargs", "node_ids=3,4"],
@@ -174,6 +174,8 @@ def test_the_run_table_sets_drive_kwargs_and_the_flags_win(tmp_path: Path) -> No
     (["--drives", "cia402", "--drive-kwargs", "velocity_unit=rps"],
      ('expected "drives.cia402.velocity_unit" one of inc/s, rpm, 0.1rpm, 0.01rpm, 0.001rpm, '
       "but got 'rps'")),
+    (["--drives", "cia402", "--drive-kwargs", "sync_counter=1"],
+     'expected "drives.cia402.sync_counter" 0 (no counter) or 2..240 (CiA 301), but got 1'),
     (["--drives", "cia402", "--sensors", "native"],
      "--sensors native does not run with --drives cia402 (it runs with --sensors none)"),
     (["--drives", "cia402", "--bus-timing", "--lockstep"],

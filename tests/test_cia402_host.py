@@ -160,6 +160,7 @@ def test_the_setup_maps_the_layout_sets_the_mode_and_starts_the_nodes(
         sdo = node.sdo
         assert node.nmt.state == "OPERATIONAL"
         assert sdo[0x1006].raw == round(PERIOD_S * 1e6)
+        assert sdo[0x1019].raw == Cia402Settings().sync_counter == 240
         assert sdo[0x1017].raw == Cia402Settings().heartbeat_ms
         assert sdo[0x6060].raw == 10
         # RPDO1: controlword, target torque; synchronous; the watchdog as its event timer
@@ -305,6 +306,9 @@ def test_arm_walks_the_state_machine_by_sdo_without_a_sync(emulated: Host) -> No
         assert host.controlwords_by_sdo(node) == [0x06, 0x07, 0x0F]
     for _ in range(5):
         host.cycle((0.2, 0.2))
+    # SYNC k carries the counter k mod 0x1019 + 1
+    assert [bytes(msg.data) for msg in host.sent if msg.arbitration_id == 0x080] == [
+        bytes((k + 1,)) for k in range(5)]
     assert [axis.state for axis in host.drives.axes] == [State.OPERATION_ENABLED] * 2
     left, right = host.drives.axes
     assert left.torque_permille > 0 > right.torque_permille  # the right motor is mirrored
@@ -339,7 +343,9 @@ def test_a_watchdog_fault_is_named_and_the_next_arm_resets_it(emulated: Host) ->
     assert host.driver.fault_names() == []
 
 
+@pytest.mark.parametrize("emulated", ["sync_counter = 0"], indirect=True)
 def test_an_estop_is_a_quick_stop_reported_until_the_next_arm(emulated: Host) -> None:
+    """(With SYNC without a counter, DLC 0.)"""
     host = emulated
     host.driver.arm(host.pump, timeout_s=HANG_S)
     for _ in range(20):
@@ -355,6 +361,7 @@ def test_an_estop_is_a_quick_stop_reported_until_the_next_arm(emulated: Host) ->
     host.driver.arm(host.pump, timeout_s=HANG_S)
     host.cycle((0.0, 0.0))
     assert host.driver.armed and host.driver.fault(time.perf_counter(), HANG_S) is None
+    assert {bytes(msg.data) for msg in host.sent if msg.arbitration_id == 0x080} == {b""}
 
 
 @pytest.mark.parametrize("emulated", ['node_ids = [7, 7]\nlayout = "dual_axis"'],

@@ -129,7 +129,8 @@ def test_a_real_time_run_tracks_and_reports_the_backend(tmp_path: Path) -> None:
     assert report["name"] == "cia402" and report["synchronous"] is True
     assert report["command_watchdog_s"] == 0.3
     assert report["frame_ids"] == sorted(cls.frame_ids(description))
-    assert report["frame_rates"]["SYNC"] == 200.0 and report["frame_lengths"]["SYNC"] == 0
+    assert report["frame_rates"]["SYNC"] == 200.0
+    assert report["frame_lengths"]["SYNC"] == 1  # the counter (0x1019)
     assert report["settings"]["node_ids"] == [1, 2]
     cycles = read_topic_table(folder / "controller.mcap", "/control/cycle")
     cmd = np.abs(cycles["tau1_cmd"]) + np.abs(cycles["tau2_cmd"])

@@ -9,7 +9,8 @@ the robot description's ``[drives]``.
 * **set-up** (the first :meth:`Cia402Drives.arm`, and after a node booted again): per node,
   NMT reset communication and the wait for its boot-up; then by SDO (``canopen``'s client,
   against the drives' EDS): 0x1000 device type and 0x1018 identity checked against the EDS,
-  0x1005 COB-ID SYNC, 0x1006 communication cycle period = the control period, 0x1017
+  0x1005 COB-ID SYNC, 0x1019 synchronous counter overflow value (``sync_counter``; 0x1006
+  at 0 meanwhile), 0x1006 communication cycle period = the control period, 0x1017
   producer heartbeat time, the PDOs it does not use disabled and the cyclic ones of
   :func:`codec.pdo_layout` mapped (COB-ID invalid, transmission type 1, RPDO event timer =
   the command watchdog, mapping count 0, entries, count, COB-ID valid), 0x6060 = 10
@@ -25,7 +26,8 @@ the robot description's ``[drives]``.
   axis is in Operation enabled. No SYNC goes out before the controller's first cycle: the
   drives number the SYNCs as cycles (the logs join on them).
 * **every cycle** (no SDO, no canopen object): the controller sends the SYNC
-  (:meth:`Cia402Drives.sync_frame`, DLC 0); the drives sample on it and answer with their
+  (:meth:`Cia402Drives.sync_frame`: its counter is the cycle modulo ``sync_counter``, or
+  none); the drives sample on it and answer with their
   TPDOs (statusword and torque actual; position and velocity actual), decoded with
   ``struct`` into the cycle's :class:`~drivers.motor.WheelSample`; the torques go out in
   the RPDOs (controlword enable operation, target torque in per mille of 0x6076), which
@@ -85,9 +87,11 @@ SENSOR_NODES = (protocol.NodeId.IMU, protocol.NodeId.POSE_SENSOR)
 _TWO_PI = 2.0 * math.pi
 
 
-def _sync() -> can.Message:
-    """A SYNC frame (a new one each time: the bus stamps what it sends)."""
-    return can.Message(arbitration_id=codec.SYNC_ID, data=b"", is_extended_id=False)
+def _sync(counter: int | None) -> can.Message:
+    """A SYNC frame, with ``counter`` (1..240) or without (None); a new one each time: the bus
+    stamps what it sends."""
+    return can.Message(arbitration_id=codec.SYNC_ID, is_extended_id=False,
+                       data=b"" if counter is None else bytes((counter,)))
 
 
 #: data length of each kind of frame consumed
@@ -275,6 +279,8 @@ class Cia402Drives(MotorDriver):
         self._cycle: int | None = None
         #: canopen's network, while the SDO set-up runs
         self._network: canopen.Network | None = None
+        #: the cycle a SYNC sent now would count as (its counter)
+        self._next_sync = 0
         #: the E-stop sent (kept until the next arm), if any
         self._estop: EstopReason | None = None
 
@@ -305,7 +311,7 @@ class Cia402Drives(MotorDriver):
         """SYNC, per axis its RPDO and two TPDOs every cycle; per node its heartbeat."""
         settings: Cia402Settings = cls.settings_of(description)
         rates: dict[str, float] = {"SYNC": rate_hz}
-        lengths: dict[str, int] = {"SYNC": 0}
+        lengths: dict[str, int] = {"SYNC": 1 if settings.sync_counter else 0}
         for wheel in WHEELS:
             for name, length in (("RPDO", codec.RPDO_CYCLIC.size),
                                  ("TPDO_STATUS", codec.TPDO_STATUS.size),
@@ -473,11 +479,23 @@ class Cia402Drives(MotorDriver):
     def send_sync(self, seq: int, frame: can.Message) -> None:
         """Send cycle ``seq``'s SYNC: the TPDOs that answer it are the cycle's samples."""
         self._cycle = seq
+        self._next_sync = seq + 1
         self._send(frame)
 
+    def _stop_sync(self) -> can.Message:
+        """A SYNC after the cycles (a stop step's), counted on from the last cycle's."""
+        self._cycle = None
+        self._next_sync += 1
+        return _sync(self._counter(self._next_sync - 1))
+
     def sync_frame(self, seq: int) -> can.Message:
-        """CiA 301's SYNC without a counter (DLC 0)."""
-        return _sync()
+        """CiA 301's SYNC: with the counter ``seq`` mod 0x1019 + 1 (``sync_counter``), or
+        without one (DLC 0)."""
+        return _sync(self._counter(seq))
+
+    def _counter(self, seq: int) -> int | None:
+        overflow = self.settings.sync_counter
+        return seq % overflow + 1 if overflow else None
 
     def wheel_samples(self) -> tuple[WheelSample | None, WheelSample | None]:
         """The position and velocity TPDOs that answered the current cycle's SYNC."""
@@ -663,8 +681,17 @@ class Cia402Drives(MotorDriver):
         sdo.check_identity()
         if objects.COB_ID_SYNC in self.od:
             sdo.write(objects.COB_ID_SYNC, 0, codec.SYNC_ID)
-        if self.period_s is not None and objects.COMMUNICATION_CYCLE_PERIOD in self.od:
-            sdo.write(objects.COMMUNICATION_CYCLE_PERIOD, 0, round(self.period_s * 1e6))
+        cycle = objects.COMMUNICATION_CYCLE_PERIOD
+        if settings.sync_counter:  # CiA 301: 0x1019 changes only while 0x1006 is 0
+            if self.od.get_variable(objects.SYNC_COUNTER_OVERFLOW) is None:
+                raise ConfigError(f"the EDS {settings.eds_path} has no 0x1019 synchronous "
+                                  "counter overflow value: set drives.cia402.sync_counter = 0 "
+                                  "(SYNC without a counter)")
+            if cycle in self.od:
+                sdo.write(cycle, 0, 0)
+            sdo.write(objects.SYNC_COUNTER_OVERFLOW, 0, settings.sync_counter)
+        if self.period_s is not None and cycle in self.od:
+            sdo.write(cycle, 0, round(self.period_s * 1e6))
         sdo.write(objects.PRODUCER_HEARTBEAT_TIME, 0, settings.heartbeat_ms)
         rpdos = {axis.layout.rpdo: axis.layout.rpdo_objects for axis in node.axes}
         tpdos = {n: mapped for axis in node.axes
@@ -762,8 +789,7 @@ class Cia402Drives(MotorDriver):
 
     def _zero_frames(self) -> list[can.Message]:
         word = _CW[Command.ENABLE_OPERATION] if self.armed else self._idle_controlword()
-        self._cycle = None
-        return [*(self._rpdo(axis, word) for axis in self.axes), _sync()]
+        return [*(self._rpdo(axis, word) for axis in self.axes), self._stop_sync()]
 
     def _estop_frames(self, reason: EstopReason) -> list[can.Message]:
         self._estop = reason
@@ -771,8 +797,7 @@ class Cia402Drives(MotorDriver):
 
     def _disarm_frames(self) -> list[can.Message]:
         word = self._idle_controlword()
-        self._cycle = None
-        return [*(self._rpdo(axis, word) for axis in self.axes), _sync()]
+        return [*(self._rpdo(axis, word) for axis in self.axes), self._stop_sync()]
 
 
 class _Sdo:

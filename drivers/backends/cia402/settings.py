@@ -57,6 +57,10 @@ class Cia402Settings:
     #: unit of 0x606C velocity actual value: "inc/s" (CiA 402 default), or "rpm", "0.1rpm",
     #: "0.01rpm", "0.001rpm" (EPOS4 and PD4-E: their 0x60A9 SI unit velocity)
     velocity_unit: str = "inc/s"
+    #: 0x1019 synchronous counter overflow value the host writes: SYNC k carries the counter
+    #: k mod this + 1 (1 byte), so the drives number the cycles exactly; 0: SYNC without a
+    #: counter (DLC 0), for drives or EDS files without 0x1019
+    sync_counter: int = 240
     #: 0x1017 producer heartbeat time the host writes [ms]
     heartbeat_ms: int = 100
     #: the drives' command watchdog: RPDO deadline monitoring, the RPDO event timer
@@ -102,6 +106,9 @@ class Cia402Settings:
         if self.rated_torque_mNm < 0:
             raise ConfigError(f'expected "{where}.rated_torque_mNm" >= 0 (0: read 0x6076), '
                               f"but got {self.rated_torque_mNm}")
+        if self.sync_counter != 0 and not 2 <= self.sync_counter <= 240:
+            raise ConfigError(f'expected "{where}.sync_counter" 0 (no counter) or 2..240 '
+                              f"(CiA 301), but got {self.sync_counter}")
         if not 1 <= self.heartbeat_ms <= 0xFFFF:
             raise ConfigError(f'expected "{where}.heartbeat_ms" between 1 and 65535 ms, but '
                               f"got {self.heartbeat_ms}")
