@@ -282,6 +282,16 @@ def test_no_sync_for_the_watchdog_time_sends_emcy_8100(drive: Drive) -> None:
     assert not master.nodes[2].emcy.active  # node 2 has no SYNC watchdog
 
 
+def test_a_consumed_heartbeat_that_stops_faults_with_emcy_8130(drive: Drive) -> None:
+    master, _, _ = drive
+    master.nodes[1].sdo[0x1016][1].raw = 127 << 16 | 200  # watch node 127, 200 ms
+    master.enable()
+    master.bus.send(can.Message(arbitration_id=0x77F, data=b"\x05", is_extended_id=False))
+    emcy = master.nodes[1].emcy.wait(0x8130, HANG_S)  # the master's heartbeat stops
+    assert emcy.code == 0x8130 and master.nodes[1].sdo[0x603F].raw == 0x8130
+    assert not master.nodes[2].emcy.active  # node 2 consumes no heartbeat
+
+
 def test_nmt_pre_operational_stopped_and_reset_communication(drive: Drive) -> None:
     master, _, _ = drive
     node = master.nodes[1]
