@@ -136,5 +136,9 @@ def test_a_real_time_run_tracks_and_reports_the_backend(tmp_path: Path) -> None:
     cmd = np.abs(cycles["tau1_cmd"]) + np.abs(cycles["tau2_cmd"])
     assert cmd.max() > 0.0
     assert run["summary"]["faults"]["exit_reason"] == "run completed"
+    # the SYNC counter numbers the plant's samples by the controller's cycle, also across
+    # the slots a loaded machine skips: every cycle joins its truth
+    timing = run["summary"]["timing"]
+    assert run["summary"]["tracking"]["cycles_joined"] == timing["cycles"]
     events = read_topic_table(folder / "controller.mcap", "/events")
     assert "armed" in list(events["name"])
