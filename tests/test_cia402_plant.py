@@ -316,6 +316,12 @@ def test_nmt_pre_operational_stopped_and_reset_communication(drive: Drive) -> No
     node.sdo.RESPONSE_TIMEOUT = 1.0
     assert node.sdo[0x1800][2].raw == 1 and node.nmt.state == "PRE-OPERATIONAL"
     assert master.frames[0x702].count(b"\x00") == 1  # only node 1 was addressed
+    node.sdo[0x6072].raw = 500
+    node.sdo[0x1017].raw = 50
+    beats = len(master.frames[0x701])
+    node.nmt.send_command(0x81)  # reset node: every object, the axis too
+    master.wait_for(lambda: b"\x00" in master.frames[0x701][beats:], "no boot-up")
+    assert node.sdo[0x6072].raw == 1000 and node.sdo[0x1017].raw == 100
 
 
 def test_malformed_and_foreign_frames_are_counted_while_the_drives_go_on(drive: Drive) -> None:
