@@ -9,6 +9,7 @@ an ``entry_points.txt`` on ``sys.path`` (``PYTHONPATH`` for a child process), fo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -22,6 +23,7 @@ from hypothesis import strategies as st
 
 from controller.__main__ import build_parser as controller_parser
 from drivers.backends import BUILTIN, GROUP, backend_names, driver_class
+from drivers.backends.cia402 import Cia402Settings
 from drivers.backends.odrive import ODriveSettings
 from drivers.cli import load_run_robot, resolve_run_options
 from drivers.errors import ConfigError
@@ -220,6 +222,28 @@ def test_random_drive_kwargs_are_accepted_or_refused_in_one_line(pairs: list[str
         return
     try:
         load_run_robot(resolve_run_options(args))
+    except ConfigError as error:
+        assert "\n" not in str(error)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([f.name for f in dataclasses.fields(Cia402Settings)]),
+                          st.text(st.characters(codec="ascii", exclude_characters="\0"),
+                                  max_size=12)),
+                min_size=1, max_size=3))
+def test_random_cia402_settings_are_accepted_or_refused_in_one_line(
+        pairs: list[tuple[str, str]]) -> None:
+    """Known keys, random values: typed, validated, and the node ids and EDS checked where
+    the controller checks them (the ids it consumes), each refusal in one line."""
+    try:
+        args = parse("--drives", "cia402", "--drive-kwargs",
+                     *(f"{key}={value}" for key, value in pairs))
+    except SystemExit as stop:
+        assert stop.code == 2
+        return
+    try:
+        description = load_run_robot(resolve_run_options(args))
+        driver_class("cia402").frame_ids(description)
     except ConfigError as error:
         assert "\n" not in str(error)
 
