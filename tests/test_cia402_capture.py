@@ -7,7 +7,8 @@ watchdogs fire. A third party, python-can's :class:`can.Logger` fed by a
 :class:`can.Notifier` on the same bus, writes a BLF file, read back with
 :class:`can.LogReader`. The capture is then decoded with canopen, without our codec:
 
-* NMT commands by canopen's ``NMT_COMMANDS``, boot-up and heartbeats by a ``RemoteNode``'s
+* SYNC's counter (CiA 301, 0x1019) numbering the cycles; NMT commands by canopen's
+  ``NMT_COMMANDS``, boot-up and heartbeats by a ``RemoteNode``'s
   NMT master (``on_heartbeat``), EMCYs by its EMCY consumer (``EmcyError``);
 * SDO: every request replayed, in order, into a ``LocalNode`` of the shipped EDS (canopen's
   SDO server), which must answer each download as the emulated drive did; the values the
@@ -373,6 +374,18 @@ def test_sdo_writes_leave_the_set_up_the_host_documents(
         assert node.sdo[objects.RPDO_COMM][objects.PDO_EVENT_TIMER].raw == round(
             RPDO_WATCHDOG_S * 1e3)
         assert node.sdo[objects.COB_ID_SYNC].raw & 0x7FF == codec.SYNC_ID
+        assert node.sdo[objects.SYNC_COUNTER_OVERFLOW].raw == settings.sync_counter
+
+
+def test_each_sync_carries_the_cycle_as_cia_301_counts_it(exchange: Exchange) -> None:
+    overflow = Cia402Drives.settings_of(exchange.description).sync_counter
+    assert overflow  # the default: SYNC with its counter
+    syncs = [msg for msg in exchange.frames() if msg.arbitration_id == codec.SYNC_ID]
+    assert all(msg.dlc == 1 for msg in syncs)
+    counters = [msg.data[0] for msg in syncs]
+    cycles = len(counters)
+    assert cycles > CYCLES
+    assert counters == [k % overflow + 1 for k in range(cycles)]  # cycle 0 is the first
 
 
 def test_pdo_maps_read_from_the_sdo_writes_are_the_documented_layout(
