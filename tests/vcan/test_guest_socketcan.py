@@ -21,7 +21,7 @@ from tests.vcan.harness import CACHE_DIR, REPO_ROOT
 
 GUEST_TESTS_DIR = Path(__file__).resolve().parent / "guest"
 #: Seconds for booting the guest and running every guest test under software emulation.
-GUEST_SUITE_TIMEOUT_S = 780
+GUEST_SUITE_TIMEOUT_S = 960
 
 
 def _guest_test_names() -> list[str]:

@@ -8,7 +8,7 @@ none aborted; the mode of operation written is cyclic synchronous torque), then 
 counter, if any, counting up), RPDO1 and TPDO1/TPDO2 per node with the lengths of the PDO
 layout. Runs inside the QEMU guest
 (software emulation), so the run is 200 cycles of lock-step at 50 Hz (the drives' watchdogs count SYNCs),
-the host's SDO and boot-up timeouts are widened, and nothing here judges timing.
+the controller's and the host's waits are widened, and nothing here judges timing.
 """
 
 from __future__ import annotations
@@ -38,6 +38,14 @@ NODES = (1, 2)
 CYCLES = 200
 #: the host's SDO set-up on a slow CPU: each transfer a python-can round trip under emulation
 SLOW_DRIVE_KWARGS = ("sdo_timeout_s=10.0", "boot_timeout_s=60.0")
+#: the controller's waits for the plant: its start-up and the arm by SDO take minutes under
+#: emulation on a busy host (the defaults, 5 s and 1 s, are for a real CPU)
+SLOW_SAFETY = """
+[safety]
+handshake_timeout_s = 300.0
+arm_timeout_s = 120.0
+lockstep_sensor_timeout_s = 30.0
+"""
 
 
 def _expedited_downloads(frames: list[can.Message], node: int
@@ -116,6 +124,8 @@ def check_canopen_capture(frames: list[can.Message]) -> None:
 @pytest.mark.skipif(shutil.which("candump") is None, reason="can-utils is not installed")
 def test_cia402_run_on_vcan0_speaks_canopen_and_its_candump_reads_back() -> None:
     folder = _run_folder("cia402")
+    config = folder.with_suffix(".toml")
+    config.write_text(SLOW_SAFETY)
     capture = folder.with_suffix(".candump.log")
     with open(capture, "w") as stream:
         candump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=stream)
@@ -123,7 +133,8 @@ def test_cia402_run_on_vcan0_speaks_canopen_and_its_candump_reads_back() -> None
             time.sleep(1.0)
             result = _wmr_hil("-i", "socketcan", "-c", CHANNEL, "--drives", "cia402",
                               "--lockstep", "--rate", "50", "--duration", str(CYCLES / 50),
-                              "--drive-kwargs", *SLOW_DRIVE_KWARGS, "--out", str(folder))
+                              "--config", str(config), "--drive-kwargs", *SLOW_DRIVE_KWARGS,
+                              "--out", str(folder), timeout=560)
         finally:
             time.sleep(1.0)
             candump.terminate()
