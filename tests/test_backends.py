@@ -9,6 +9,7 @@ an ``entry_points.txt`` on ``sys.path`` (``PYTHONPATH`` for a child process), fo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -22,6 +23,7 @@ from hypothesis import strategies as st
 
 from controller.__main__ import build_parser as controller_parser
 from drivers.backends import BUILTIN, GROUP, backend_names, driver_class
+from drivers.backends.cia402 import Cia402Settings
 from drivers.backends.odrive import ODriveSettings
 from drivers.cli import load_run_robot, resolve_run_options
 from drivers.errors import ConfigError
@@ -68,7 +70,8 @@ def test_the_shipped_backends_are_registered_through_the_entry_point_group() -> 
 
 def test_a_third_party_backend_is_found_and_a_broken_one_breaks_only_itself(
         third_party: Path) -> None:
-    assert set(backend_names()) == {"native", "odrive", "missing", "raising", "wrong", "extra"}
+    assert set(backend_names()) == {"native", "odrive", "cia402", "missing", "raising", "wrong",
+                                    "extra"}
     assert backend_names()[0] == "native"
     assert driver_class("extra").name == "extra"
     for name, text in (("missing", "No module named 'wmr_no_such_module'"),
@@ -154,6 +157,32 @@ def test_the_run_table_sets_drive_kwargs_and_the_flags_win(tmp_path: Path) -> No
      "expected --drive-kwargs encoder_rate_ms= a value like 10, but got 'fast'"),
     (["--drives", "odrive", "--sensors", "native"],
      "--sensors native does not run with --drives odrive (it runs with --sensors none)"),
+    (["--drives", "cia402", "--drive-kwargs", "bogus=1"],
+     ("unknown --drive-kwargs key 'bogus' for --drives cia402 (known: node_ids, layout, eds, "
+      "increments_per_rev, rated_torque_mNm, velocity_unit, sync_counter, heartbeat_ms, "
+      "rpdo_watchdog_s, sdo_timeout_s, boot_timeout_s)")),
+    (["--drives", "cia402", "--drive-kwargs", "eds=/no/such.eds"],
+     '"drives.cia402.eds": no such file: /no/such.eds'),
+    (["--drives", "cia402", "--drive-kwargs", "node_ids=3,4"],
+     ("CiA 402 node id 3 collides with the native sensors' frames on the bus: its CANopen ids "
+      "hold IMU (0x183); choose other drives.cia402.node_ids")),
+    (["--drives", "cia402", "--drive-kwargs", "node_ids=4,1"],
+     ("CiA 402 node id 4 collides with the native sensors' frames on the bus: its CANopen ids "
+      "hold EMCY_IMU (0x084), POSE_FIX_XY (0x184), HEARTBEAT_IMU (0x704); choose other "
+      "drives.cia402.node_ids")),
+    (["--drives", "cia402", "--drive-kwargs", "layout=dual_axis"],
+     ('expected "drives.cia402.node_ids" to name one node twice with layout "dual_axis", but '
+      "got [1, 2]")),
+    (["--drives", "cia402", "--drive-kwargs", "velocity_unit=rps"],
+     ('expected "drives.cia402.velocity_unit" one of inc/s, rpm, 0.1rpm, 0.01rpm, 0.001rpm, '
+      "but got 'rps'")),
+    (["--drives", "cia402", "--drive-kwargs", "sync_counter=1"],
+     'expected "drives.cia402.sync_counter" 0 (no counter) or 2..240 (CiA 301), but got 1'),
+    (["--drives", "cia402", "--sensors", "native"],
+     "--sensors native does not run with --drives cia402 (it runs with --sensors none)"),
+    (["--drives", "cia402", "--bus-timing", "--lockstep"],
+     ("--bus-timing in lock-step models the native cycle's frames (SYNC with its seq, the "
+      "encoder and torque frames); with --drives cia402 it runs in real time only for now")),
 ])
 def test_bad_drive_settings_get_one_line_and_status_2(argv: list[str], text: str,
                                                       tmp_path: Path) -> None:
@@ -162,6 +191,24 @@ def test_bad_drive_settings_get_one_line_and_status_2(argv: list[str], text: str
                             capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"wmr-controller: error: {text}"]
+
+
+@pytest.mark.parametrize("text, error", [
+    ("[FileInfo]\nFileName=x\n[1000\n", ("not a valid EDS: ParsingError: Source contains "
+     "parsing errors: ")),
+    ("[FileInfo]\nFileName=x\n", ("not a CiA 402 drive's EDS: it has no 0x1000 device type "
+     "(canopen: eds file does not have a DeviceInfo section. This section is mandatory)")),
+])
+def test_a_malformed_eds_gets_one_line_and_status_2(text: str, error: str,
+                                                    tmp_path: Path) -> None:
+    eds = tmp_path / "drive.eds"
+    eds.write_text(text)
+    result = subprocess.run([sys.executable, "-m", "controller", "--drives", "cia402",
+                             "--drive-kwargs", f"eds={eds}", "--out", str(tmp_path / "no")],
+                            capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"wmr-controller: error: {eds}: {error}")
 
 
 @settings(max_examples=60, deadline=None)
@@ -175,6 +222,28 @@ def test_random_drive_kwargs_are_accepted_or_refused_in_one_line(pairs: list[str
         return
     try:
         load_run_robot(resolve_run_options(args))
+    except ConfigError as error:
+        assert "\n" not in str(error)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([f.name for f in dataclasses.fields(Cia402Settings)]),
+                          st.text(st.characters(codec="ascii", exclude_characters="\0"),
+                                  max_size=12)),
+                min_size=1, max_size=3))
+def test_random_cia402_settings_are_accepted_or_refused_in_one_line(
+        pairs: list[tuple[str, str]]) -> None:
+    """Known keys, random values: typed, validated, and the node ids and EDS checked where
+    the controller checks them (the ids it consumes), each refusal in one line."""
+    try:
+        args = parse("--drives", "cia402", "--drive-kwargs",
+                     *(f"{key}={value}" for key, value in pairs))
+    except SystemExit as stop:
+        assert stop.code == 2
+        return
+    try:
+        description = load_run_robot(resolve_run_options(args))
+        driver_class("cia402").frame_ids(description)
     except ConfigError as error:
         assert "\n" not in str(error)
 

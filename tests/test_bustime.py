@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import protocol
+from drivers.backends.cia402 import codec as cia402
 from drivers.bustime import (
     FD_LENGTHS,
     classic_bit_count,
@@ -121,7 +122,7 @@ def test_sync_of_the_native_protocol_is_68_bits_with_seq_zero() -> None:
     assert frame_bits(0x080, b"\x00\x00").bits == 68 == ref_classic(0x080, b"\x00\x00")[0]
 
 
-# -- the native and ODrive frame sets, at minimum and maximum stuffing ----------------------
+# -- the native, ODrive and CiA 402 frame sets, at minimum and maximum stuffing ------------
 
 NATIVE = [(f.name, f.frame_id, f.length) for f in protocol.FRAMES]
 #: ODrive CANSimple: (node << 5) | cmd, 8 data bytes (Set_Input_Torque 0x0E, encoder 0x09,
@@ -130,7 +131,26 @@ ODRIVE = [(f"odrive {node} cmd {cmd:#x}", (node << 5) | cmd, 8)
           for node in (0, 1) for cmd in (0x01, 0x09, 0x0E)]
 
 
-@pytest.mark.parametrize(("name", "can_id", "length"), NATIVE + ODRIVE)
+#: CiA 402 over the CiA 301 pre-defined connection set (drivers.backends.cia402.codec), nodes
+#: 1 and 2: NMT, SYNC (without and with its 1-byte counter), EMCY, RPDO1 and TPDO1/TPDO2, the
+#: second axis of a dual-axis node (RPDO2, TPDO3, TPDO4), SDO both ways (8 bytes) and the
+#: heartbeat (1 byte: the state)
+CIA402 = [("cia402 NMT", cia402.NMT_ID, cia402.NMT_COMMAND.size),
+          ("cia402 SYNC", cia402.SYNC_ID, 0), ("cia402 SYNC with counter", cia402.SYNC_ID, 1)] + [
+    (f"cia402 node {node} {kind}", can_id, length)
+    for node in (1, 2)
+    for kind, can_id, length in (
+        ("EMCY", cia402.emcy_id(node), cia402.EMCY.size),
+        *((f"RPDO{axis + 1}", cia402.rpdo_id(cia402.pdo_layout(axis).rpdo, node),
+           cia402.RPDO_CYCLIC.size) for axis in (0, 1)),
+        *((f"TPDO{n}", cia402.tpdo_id(n, node), struct.size) for axis in (0, 1)
+          for n, struct in zip(cia402.pdo_layout(axis).tpdos,
+                               (cia402.TPDO_STATUS, cia402.TPDO_MOTION))),
+        ("SDO tx", cia402.sdo_tx_id(node), 8), ("SDO rx", cia402.sdo_rx_id(node), 8),
+        ("heartbeat", cia402.heartbeat_id(node), 1))]
+
+
+@pytest.mark.parametrize(("name", "can_id", "length"), NATIVE + ODRIVE + CIA402)
 def test_every_frame_kind_at_min_and_max_stuffing_matches_the_literal_count(
         name: str, can_id: int, length: int) -> None:
     low, high = stuffing_extremes(can_id, length, passes=1)
@@ -138,6 +158,7 @@ def test_every_frame_kind_at_min_and_max_stuffing_matches_the_literal_count(
         bits, stuffing = ref_classic(can_id, data)
         model = frame_bits(can_id, data)
         assert (model.bits, model.stuff_bits) == (bits, stuffing), data.hex()
+        assert model.duration_s(1e6) == pytest.approx(bits * 1e-6)
     assert frame_bits(can_id, low).stuff_bits <= frame_bits(can_id, high).stuff_bits
     msg = can.Message(arbitration_id=can_id, data=high, is_extended_id=False)
     assert frame_bits_of(msg) == frame_bits(can_id, high)
