@@ -56,12 +56,13 @@ def _digests(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
-    """Two lock-step cia402 runs of the same seed and one of the native drives on odometry
-    alone (``--sensors none``, the sensors cia402 runs with), side by side, each on its own
-    bus."""
+    """Two lock-step cia402 runs of the same seed (``--log-frames``) and one of the native
+    drives on odometry alone (``--sensors none``, the sensors cia402 runs with), side by
+    side, each on its own bus."""
     folders = [tmp_path_factory.mktemp("lockstep") / "run" for _ in range(3)]
     flags = ("--lockstep", "--duration", str(LOCKSTEP_S), "--seed", "7")
-    procs = [_run(folders[0], free_port(), *flags), _run(folders[1], free_port(), *flags),
+    procs = [_run(folders[0], free_port(), *flags, "--log-frames"),
+             _run(folders[1], free_port(), *flags, "--log-frames"),
              _run(folders[2], free_port(), *flags, "--sensors", "none", drives="native")]
     for proc in procs:
         _finish(proc)
@@ -70,7 +71,9 @@ def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path,
 
 def test_a_lockstep_run_is_deterministic(lockstep_runs: tuple[Path, Path, Path]) -> None:
     first, second, _ = lockstep_runs
-    assert _digests(first) == _digests(second)
+    assert _digests(first) == _digests(second)  # --log-frames included: from the first SYNC
+    frames = read_topic_table(first / "plant.mcap", "/can/frames")
+    assert frames["id"][0] == 0x080 and len(frames["id"]) > round(LOCKSTEP_S * 1000)
 
 
 def test_a_lockstep_run_moves_the_robot_as_the_native_drives_do(

@@ -792,8 +792,8 @@ class Cia402Drives(MotorDriver):
         return [*(self._rpdo(axis, word) for axis in self.axes), self._stop_sync()]
 
     def _estop_frames(self, reason: EstopReason) -> list[can.Message]:
-        self._estop = reason
-        return self._zero_frames()
+        self._estop = reason  # the idle controlword is quick stop from now on
+        return self._disarm_frames()
 
     def _disarm_frames(self) -> list[can.Message]:
         word = self._idle_controlword()

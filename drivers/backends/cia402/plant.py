@@ -1006,7 +1006,7 @@ def serve(args: argparse.Namespace, options: RunOptions, plant: Plant, *,
                                on_start=None if poller is None else poller.start)
         if options.log_frames:
             from logs.frames import FrameLogger
-            bus.hook = FrameLogger(log, node.log_time_ns)
+            bus.hook = FrameLogger(log, node.log_time_ns, lockstep=options.lockstep)
         for drive in (NodeId.DRIVE_LEFT, NodeId.DRIVE_RIGHT):  # the axes switch the motors
             plant.nmt(NmtCommand.ARM, drive)
         try:
