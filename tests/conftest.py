@@ -1,10 +1,12 @@
 """Shared fixtures and helpers: a free UDP port per test for the host-local bus; a process's
-state from /proc; a controller node without a bus; the signal handlers kept."""
+state from /proc; a plant process stopped as Ctrl-C stops it; a controller node without a
+bus; the signal handlers kept."""
 
 from __future__ import annotations
 
 import signal
 import socket
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -45,6 +47,20 @@ def process_ended(pid: int) -> bool:
         return process_stat(pid)[0] in "ZX"
     except FileNotFoundError:
         return True
+
+
+def interrupt_and_wait(process: subprocess.Popen[str], timeout_s: float) -> str:
+    """SIGINT ``process`` if it still runs and wait for it; return its stderr. One that does
+    not end within ``timeout_s`` seconds is killed, and the timeout raised."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+    try:
+        _, stderr = process.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.communicate()
+        raise
+    return stderr
 
 
 @pytest.fixture

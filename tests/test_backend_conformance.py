@@ -39,7 +39,7 @@ from drivers.motor import MotorDriver
 from drivers.protocol import EstopReason
 from drivers.robot import DEFAULT_ROBOT_FILE, RobotDescription, load_robot
 from logs.reader import read_messages, read_topic_table
-from tests.conftest import process_group
+from tests.conftest import interrupt_and_wait, process_group
 
 pytestmark = pytest.mark.slow
 
@@ -153,14 +153,7 @@ def emulated(backend: str, tmp_path: Path, bus_port: int) -> Iterator[Emulated]:
     finally:
         host.driver.disarm()
         host.close()
-        if plant.poll() is None:
-            plant.send_signal(signal.SIGINT)
-        try:
-            _, stderr = plant.communicate(timeout=HANG_S)
-        except subprocess.TimeoutExpired:
-            plant.kill()
-            plant.communicate()
-            raise
+        stderr = interrupt_and_wait(plant, HANG_S)
         assert plant.returncode == 0, stderr
 
 

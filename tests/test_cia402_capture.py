@@ -26,7 +26,6 @@ PDO frame must equal canopen's. Behaviour only: no timing is asserted.
 from __future__ import annotations
 
 import math
-import signal
 import subprocess
 import sys
 import time
@@ -51,7 +50,7 @@ from drivers.backends.cia402.settings import SHIPPED_EDS
 from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
 from drivers.motor import WheelSample
 from drivers.robot import DEFAULT_ROBOT_FILE, RobotDescription, load_robot
-from tests.conftest import free_port, without_python_can_config
+from tests.conftest import free_port, interrupt_and_wait, without_python_can_config
 
 pytestmark = pytest.mark.slow
 
@@ -164,14 +163,7 @@ def _exchange(folder: Path, port: int) -> Exchange:
         driver.disarm()
         pump(0.2)
     finally:
-        if plant.poll() is None:
-            plant.send_signal(signal.SIGINT)
-        try:
-            _, stderr = plant.communicate(timeout=HANG_S)
-        except subprocess.TimeoutExpired:
-            plant.kill()
-            plant.communicate()
-            raise
+        stderr = interrupt_and_wait(plant, HANG_S)
         bus.shutdown()
         time.sleep(0.2)  # the listener's last datagrams
         notifier.stop()  # and the logger: the BLF file is complete

@@ -10,7 +10,6 @@ time, host-local ``udp_multicast``) for the state machine.
 from __future__ import annotations
 
 import itertools
-import signal
 import struct
 import subprocess
 import sys
@@ -32,6 +31,7 @@ from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
 from drivers.errors import ConfigError, DriverFaultError, WatchdogError
 from drivers.protocol import EstopReason
 from drivers.robot import DEFAULT_ROBOT_FILE, RobotDescription, load_robot
+from tests.conftest import interrupt_and_wait
 
 PERIOD_S = 0.005
 #: a bound against a hang, never a timing assertion [s]
@@ -288,13 +288,7 @@ def emulated(request: pytest.FixtureRequest, tmp_path: Path, bus_port: int) -> I
     finally:
         host.driver.disarm()
         host.bus.shutdown()
-        plant.send_signal(signal.SIGINT)
-        try:
-            _, stderr = plant.communicate(timeout=HANG_S)
-        except subprocess.TimeoutExpired:
-            plant.kill()
-            plant.communicate()
-            raise
+        stderr = interrupt_and_wait(plant, HANG_S)
         assert plant.returncode == 0, stderr
 
 

@@ -28,6 +28,7 @@ from drivers.backends.cia402.objects import State, state_of
 from drivers.backends.cia402.plant import EDS_PATH
 from drivers.bus import DEFAULT_GROUP, HostLocalMulticastBus
 from logs.reader import read_messages, read_topic_table
+from tests.conftest import interrupt_and_wait
 
 pytestmark = pytest.mark.slow
 
@@ -100,14 +101,7 @@ def start_plant(folder: Path, port: int, *extra: str) -> subprocess.Popen[str]:
 
 def stop_plant(plant: subprocess.Popen[str], folder: Path) -> dict[str, Any]:
     """Stop the plant (SIGINT); it must exit 0 without a traceback. Returns its run.json."""
-    if plant.poll() is None:
-        plant.send_signal(signal.SIGINT)
-    try:
-        _, stderr = plant.communicate(timeout=HANG_S)
-    except subprocess.TimeoutExpired:
-        plant.kill()
-        plant.communicate()
-        raise
+    stderr = interrupt_and_wait(plant, HANG_S)
     assert plant.returncode == 0, stderr
     assert "Traceback" not in stderr, stderr
     run: dict[str, Any] = json.loads((folder / "run.json").read_text())
